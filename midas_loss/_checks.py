@@ -1,0 +1,230 @@
+"""Validation of user input, in one place.
+
+Every public function of the package validates its arguments through these helpers, so that
+bad input always gets the same kind of message: the argument's name, what was expected and
+what was given. Errors are ``TypeError`` for a wrong type or dtype and ``ValueError`` for a
+wrong shape or value; nothing here uses ``assert``.
+
+The helpers that inspect tensor *values* (finiteness, signs) synchronise with the device; they
+are called once per public call, never inside loops, and can be skipped with ``check_values=False``
+where a function offers that.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import torch
+from torch import Tensor
+
+__all__: list[str] = []  # private module
+
+FLOATING = (torch.float16, torch.bfloat16, torch.float32, torch.float64)
+
+
+def _shape(t: Tensor) -> str:
+    return "(" + ", ".join(str(s) for s in t.shape) + ")"
+
+
+def check_tensor(name: str, value: Any) -> Tensor:
+    """Return ``value`` if it is a tensor, else raise ``TypeError``."""
+    if not isinstance(value, Tensor):
+        raise TypeError(f"{name}: expected a torch.Tensor, got {type(value).__name__}")
+    return value
+
+
+def check_floating(name: str, value: Any) -> Tensor:
+    """A floating-point tensor (float16, bfloat16, float32 or float64)."""
+    t = check_tensor(name, value)
+    if t.dtype not in FLOATING:
+        raise TypeError(
+            f"{name}: expected a floating-point tensor (float16, bfloat16, float32 or float64), "
+            f"got dtype {t.dtype}"
+        )
+    return t
+
+
+def check_rank(name: str, t: Tensor, rank: int, layout: str) -> Tensor:
+    """A tensor of exactly ``rank`` dimensions; ``layout`` names them, e.g. ``"(B, D, H, W)"``."""
+    if t.dim() != rank:
+        raise ValueError(f"{name}: expected a {rank}-D tensor {layout}, got shape {_shape(t)}")
+    return t
+
+
+def check_finite(name: str, t: Tensor) -> Tensor:
+    """No NaN or infinity anywhere in ``t`` (one device sync)."""
+    if t.numel() and not bool(torch.isfinite(t).all()):
+        bad = int((~torch.isfinite(t)).sum())
+        raise ValueError(f"{name}: expected finite values, got {bad} NaN/inf entries")
+    return t
+
+
+def check_nonnegative_values(name: str, t: Tensor) -> Tensor:
+    """No negative entry in ``t`` (one device sync)."""
+    if t.numel():
+        low = t.min()
+        if bool(low < 0):
+            raise ValueError(
+                f"{name}: expected non-negative probabilities, got minimum {float(low):.6g}"
+            )
+    return t
+
+
+def check_volume(name: str, value: Any, *, check_values: bool = True) -> Tensor:
+    """A probability volume (B, D, H, W): floating, finite and non-negative, D >= 1."""
+    t = check_rank(name, check_floating(name, value), 4, "(B, D, H, W)")
+    if t.shape[1] < 1:
+        raise ValueError(f"{name}: expected at least one disparity bin (D >= 1), got shape {_shape(t)}")
+    if check_values:
+        check_finite(name, t)
+        check_nonnegative_values(name, t)
+    return t
+
+
+def check_logits(name: str, value: Any, *, check_values: bool = False) -> Tensor:
+    """A logit volume (B, D, H, W): floating; finite when ``check_values``."""
+    t = check_rank(name, check_floating(name, value), 4, "(B, D, H, W)")
+    if t.shape[1] < 1:
+        raise ValueError(f"{name}: expected at least one disparity bin (D >= 1), got shape {_shape(t)}")
+    if check_values:
+        check_finite(name, t)
+    return t
+
+
+def check_params(name: str, value: Any) -> Tensor:
+    """Mode parameters (B, K, 3, H, W), channels (w, mu, b), floating."""
+    t = check_rank(name, check_floating(name, value), 5, "(B, K, 3, H, W)")
+    if t.shape[2] != 3:
+        raise ValueError(
+            f"{name}: expected 3 channels (w, mu, b) in dim 2 of (B, K, 3, H, W), got shape {_shape(t)}"
+        )
+    return t
+
+
+def check_disparity(name: str, value: Any, batch: int, height: int, width: int) -> Tensor:
+    """A disparity map (B, H, W) matching the given sizes; any floating dtype; NaN/inf allowed
+    (they mark invalid pixels)."""
+    t = check_rank(name, check_floating(name, value), 3, "(B, H, W)")
+    expected = (batch, height, width)
+    if tuple(t.shape) != expected:
+        raise ValueError(
+            f"{name}: expected shape (B, H, W) = {expected}, got {_shape(t)}"
+        )
+    return t
+
+
+def check_mask(name: str, value: Any, batch: int, height: int, width: int) -> Tensor:
+    """A boolean mask (B, H, W) matching the given sizes."""
+    t = check_tensor(name, value)
+    if t.dtype != torch.bool:
+        raise TypeError(f"{name}: expected a torch.bool tensor, got dtype {t.dtype}")
+    expected = (batch, height, width)
+    if tuple(t.shape) != expected:
+        raise ValueError(f"{name}: expected shape (B, H, W) = {expected}, got {_shape(t)}")
+    return t
+
+
+def check_same_device(names: Sequence[str], tensors: Sequence[Tensor]) -> None:
+    """All tensors on one device."""
+    devices = {t.device for t in tensors}
+    if len(devices) > 1:
+        listing = ", ".join(f"{n} on {t.device}" for n, t in zip(names, tensors, strict=True))
+        raise ValueError(f"expected all tensors on one device, got {listing}")
+
+
+def check_number(
+    name: str,
+    value: Any,
+    *,
+    minimum: float | None = None,
+    maximum: float | None = None,
+    strict_min: bool = False,
+    integer: bool = False,
+) -> float:
+    """A real (or integer) Python number within bounds; returns it."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        kind = "an integer" if integer else "a real number"
+        raise TypeError(f"{name}: expected {kind}, got {type(value).__name__} {value!r}")
+    if integer and not isinstance(value, int):
+        raise TypeError(f"{name}: expected an integer, got {type(value).__name__} {value!r}")
+    if value != value or value in (float("inf"), float("-inf")):
+        raise ValueError(f"{name}: expected a finite number, got {value!r}")
+    if minimum is not None:
+        if strict_min and not value > minimum:
+            raise ValueError(f"{name}: expected a value > {minimum}, got {value!r}")
+        if not strict_min and not value >= minimum:
+            raise ValueError(f"{name}: expected a value >= {minimum}, got {value!r}")
+    if maximum is not None and not value <= maximum:
+        raise ValueError(f"{name}: expected a value <= {maximum}, got {value!r}")
+    return value
+
+
+def check_optional_int(name: str, value: Any, *, minimum: int = 1) -> int | None:
+    """``None`` or an integer >= ``minimum``."""
+    if value is None:
+        return None
+    return int(check_number(name, value, minimum=minimum, integer=True))
+
+
+def check_choice(name: str, value: Any, choices: Sequence[str]) -> str:
+    """One of the given strings."""
+    if value not in choices:
+        raise ValueError(f"{name}: expected one of {', '.join(map(repr, choices))}, got {value!r}")
+    return value
+
+
+def check_length(name: str, seq: Sequence[Any], expected: int, what: str) -> None:
+    """A sequence of exactly ``expected`` items (never truncated like ``zip``)."""
+    if len(seq) != expected:
+        raise ValueError(f"{name}: expected {expected} entries (one per {what}), got {len(seq)}")
+
+
+def check_members(name: str, value: Any, *, check_values: bool = True) -> list[Tensor]:
+    """Ensemble member volumes: a non-empty sequence of (B, D, H, W) tensors of one shape, or one
+    (M, B, D, H, W) tensor. Returns the list of M volumes."""
+    if isinstance(value, Tensor):
+        if value.dim() == 4:
+            raise ValueError(
+                f"{name}: expected a sequence of M volumes (B, D, H, W) or one (M, B, D, H, W) "
+                f"tensor, got a single 4-D tensor of shape {_shape(value)}; wrap it in a list"
+            )
+        check_rank(name, check_floating(name, value), 5, "(M, B, D, H, W)")
+        members = list(value.unbind(0))
+    elif isinstance(value, Sequence) and not isinstance(value, (str, bytes)):
+        members = list(value)
+    else:
+        raise TypeError(
+            f"{name}: expected a sequence of tensors or a (M, B, D, H, W) tensor, "
+            f"got {type(value).__name__}"
+        )
+    if not members:
+        raise ValueError(f"{name}: expected at least one ensemble member, got none")
+    for i, m in enumerate(members):
+        check_volume(f"{name}[{i}]", m, check_values=check_values)
+    first = members[0]
+    for i, m in enumerate(members[1:], start=1):
+        if m.shape != first.shape:
+            raise ValueError(
+                f"{name}[{i}]: expected the shape of {name}[0], (B, D, H, W) = {_shape(first)}, "
+                f"got {_shape(m)}"
+            )
+        if m.device != first.device:
+            raise ValueError(f"{name}[{i}]: expected device {first.device}, got {m.device}")
+    return members
+
+
+def check_image_pair(left: Any, right: Any, *, channels: int = 3) -> tuple[Tensor, Tensor]:
+    """A stereo pair of image batches (B, C, H, W): floating, ``channels`` channels, equal
+    shapes, dtypes and devices."""
+    layout = f"(B, {channels}, H, W)"
+    lt = check_rank("left", check_floating("left", left), 4, layout)
+    rt = check_rank("right", check_floating("right", right), 4, layout)
+    if lt.shape[1] != channels:
+        raise ValueError(f"left: expected {channels} channels {layout}, got shape {_shape(lt)}")
+    if rt.shape != lt.shape:
+        raise ValueError(f"right: expected the shape of left, {_shape(lt)}, got {_shape(rt)}")
+    if rt.dtype != lt.dtype:
+        raise TypeError(f"right: expected the dtype of left, {lt.dtype}, got {rt.dtype}")
+    check_same_device(("left", "right"), (lt, rt))
+    return lt, rt

@@ -1,0 +1,65 @@
+"""Small tensor primitives shared by the vectorized algorithms (private)."""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+__all__: list[str] = []
+
+
+def index_dtype(n: int) -> torch.dtype:
+    """The narrowest signed integer dtype that holds indices ``-1 .. n``."""
+    return torch.int16 if n < 2**15 - 1 else torch.int32
+
+
+def cummax_(x: Tensor, dim: int) -> Tensor:
+    """In-place inclusive running maximum along ``dim`` (log-step scan).
+
+    ``torch.cummax`` also computes arg-indices and is an order of magnitude slower on CPU for
+    the small integer tensors used here; ceil(log2(n)) shifted maxima give the same values.
+    """
+    n = x.shape[dim]
+    step = 1
+    while step < n:
+        head = x.narrow(dim, step, n - step)
+        head.copy_(torch.maximum(head, x.narrow(dim, 0, n - step)))
+        step *= 2
+    return x
+
+
+def rev_cummin_(x: Tensor, dim: int) -> Tensor:
+    """In-place inclusive running minimum along ``dim`` from the far end (log-step scan)."""
+    n = x.shape[dim]
+    step = 1
+    while step < n:
+        head = x.narrow(dim, 0, n - step)
+        head.copy_(torch.minimum(head, x.narrow(dim, step, n - step)))
+        step *= 2
+    return x
+
+
+def pack_order_key(values: Tensor, index: Tensor, valid: Tensor, n: int) -> Tensor:
+    """Unique int64 ordering keys: larger value first, ties to the smaller index.
+
+    ``values`` must be non-negative and of at most 32 bits (float16, bfloat16, float32); their
+    IEEE bit patterns are monotone in the value, so ``bits * 2**16 + (n - 1 - index)`` orders
+    exactly as (value descending, index ascending). Invalid entries get key -1.
+
+    Shape:
+        - values, index, valid: any common broadcastable shape.
+        - output: the broadcast shape, int64.
+    """
+    if values.dtype == torch.float32:
+        bits = values.view(torch.int32).to(torch.int64)
+    elif values.dtype in (torch.float16, torch.bfloat16):
+        bits = values.view(torch.int16).to(torch.int64)
+    else:  # pragma: no cover - guarded by callers
+        raise TypeError(f"pack_order_key: unsupported dtype {values.dtype}")
+    key = bits * 65536 + (n - 1 - index.to(torch.int64))
+    return torch.where(valid, key, torch.full_like(key, -1))
+
+
+def unpack_order_index(key: Tensor, n: int) -> Tensor:
+    """Inverse of :func:`pack_order_key` for the index part (garbage where key == -1)."""
+    return (n - 1) - torch.remainder(key, 65536)

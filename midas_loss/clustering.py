@@ -1,0 +1,208 @@
+"""Fusion of the ensemble's modes with the label: 1-D DBSCAN along mu, then cluster means.
+
+Per pixel, the points are every member mode with weight > 0 plus the *label point*
+(w = ``label_weight``, mu = label disparity, b = ``label_scale``). DBSCAN runs along mu with
+scikit-learn's semantics:
+
+* a point's neighbourhood is every point with ``|mu_j - mu_i| <= radius``, itself included;
+* a *core* point has at least ``min_pts`` points in its neighbourhood;
+* clusters are the connected groups of core points (two cores are connected when they are
+  neighbours), plus *border* points: non-core points within ``radius`` of a core. A border
+  point next to two clusters joins the one scikit-learn would give it: the cluster whose
+  lowest-indexed core comes first in point order (member 0's modes, member 1's, ..., the label
+  point last);
+* everything else is noise.
+
+Noise is dropped, except the label point, which always forms a cluster (alone if it is noise).
+Each cluster is fused into the mean of its members' (w, mu, b); the label cluster's mu is then
+set to the label. The output holds the label cluster in slot 0 and the other clusters by
+descending total weight (ties: smaller mu first).
+
+Vectorized: sort the points' mu per pixel, count neighbourhoods with ``searchsorted``, find
+cluster starts among the cores with a running maximum, number clusters with a cumulative sum
+and fuse with ``scatter_add``. No per-pixel loops.
+
+The neighbourhood test is evaluated as ``mu_j <= mu_i + radius`` on the sorted values; it can
+differ from scikit-learn's Euclidean distance only when ``|mu_j - mu_i|`` is within one rounding
+error of ``radius``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from torch import Tensor
+
+from ._checks import check_disparity, check_number, check_optional_int, check_params
+from ._scan import cummax_, pack_order_key, rev_cummin_, unpack_order_index
+
+__all__ = ["cluster_modes"]
+
+
+def _as_points(modes: Tensor | Sequence[Tensor]) -> Tensor:
+    if isinstance(modes, Tensor):
+        return check_params("modes", modes)
+    if not isinstance(modes, Sequence) or isinstance(modes, (str, bytes)) or not modes:
+        raise TypeError(
+            "modes: expected a (B, N, 3, H, W) tensor or a non-empty sequence of "
+            f"(B, K, 3, H, W) tensors, got {type(modes).__name__}"
+        )
+    parts = [check_params(f"modes[{i}]", m) for i, m in enumerate(modes)]
+    ref = parts[0].shape
+    for i, m in enumerate(parts[1:], start=1):
+        if (m.shape[0], *m.shape[2:]) != (ref[0], *ref[2:]):
+            raise ValueError(
+                f"modes[{i}]: expected (B, K, 3, H, W) with B, H, W = {ref[0]}, {ref[3]}, {ref[4]} "
+                f"as modes[0], got shape {tuple(m.shape)}"
+            )
+    return torch.cat(parts, dim=1)
+
+
+def cluster_modes(
+    modes: Tensor | Sequence[Tensor],
+    disp: Tensor,
+    num_bins: int,
+    *,
+    radius: float = 3.0,
+    min_pts: int = 2,
+    label_weight: float = 1.0,
+    label_scale: float = 0.8,
+    max_clusters: int | None = None,
+    drop_noise: bool = True,
+) -> Tensor:
+    """Cluster the ensemble's modes together with the label point and fuse each cluster.
+
+    Args:
+        modes: All members' modes, concatenated along K (or a sequence of per-member tensors,
+            concatenated here). Slots with w <= 0 are unused and never join a cluster.
+        disp: Ground-truth disparity in bins. Pixels whose label is not finite or outside
+            ``[0, num_bins)`` get no target (w = 0 in every slot).
+        num_bins: Number of disparity bins D of the volumes the modes came from.
+        radius: DBSCAN neighbourhood radius along mu (bins).
+        min_pts: DBSCAN minimum neighbourhood size, the point itself included.
+        label_weight: Weight of the label point.
+        label_scale: Laplace scale b of the label point.
+        max_clusters: Keep at most this many clusters (the label cluster is never dropped);
+            the output then has exactly this many slots. ``None``: as many as the busiest pixel
+            needs.
+        drop_noise: Drop DBSCAN noise (the paper's biased-knowledge filtering). ``False``
+            keeps every noise point as a cluster of its own (the ablation without filtering).
+
+    Returns:
+        Fused parameters (w, mu, b), label cluster in slot 0, unused slots (0, 0, 1); dtype
+        float32 for half-precision input, else the input's.
+
+    Shape:
+        - modes: (B, N, 3, H, W), N = M * K
+        - disp: (B, H, W)
+        - output: (B, K', 3, H, W)
+    """
+    pts = _as_points(modes)
+    b_, n, _, h, w = pts.shape
+    disp = check_disparity("disp", disp, b_, h, w)
+    num_bins = int(check_number("num_bins", num_bins, minimum=1, integer=True))
+    check_number("radius", radius, minimum=0.0)
+    min_pts = int(check_number("min_pts", min_pts, minimum=1, integer=True))
+    check_number("label_weight", label_weight, minimum=0.0, strict_min=True)
+    check_number("label_scale", label_scale, minimum=0.0, strict_min=True)
+    max_clusters = check_optional_int("max_clusters", max_clusters, minimum=1)
+    if disp.device != pts.device:
+        raise ValueError(f"disp: expected device {pts.device} (that of modes), got {disp.device}")
+
+    dt = torch.promote_types(pts.dtype, torch.float32)
+    dev = pts.device
+    pts = pts.to(dt)
+    label = disp.to(dt)
+    label_ok = torch.isfinite(label) & (label >= 0) & (label < num_bins)
+    p = n + 1  # member points, then the label point
+
+    w_all = torch.cat([pts[:, :, 0], torch.full_like(label, label_weight).unsqueeze(1)], 1)
+    mu_all = torch.cat([pts[:, :, 1], torch.where(label_ok, label, 0).unsqueeze(1)], 1)
+    b_all = torch.cat([pts[:, :, 2], torch.full_like(label, label_scale).unsqueeze(1)], 1)
+    valid = torch.cat([pts[:, :, 0] > 0, label_ok.unsqueeze(1)], 1) & torch.isfinite(mu_all)
+    valid &= label_ok.unsqueeze(1)  # a pixel without a label gets no target at all
+
+    inf = torch.tensor(float("inf"), dtype=dt, device=dev)
+    s, perm = torch.sort(torch.where(valid, mu_all, inf), dim=1, stable=True)
+    valid = valid.gather(1, perm)
+    is_label = perm == n
+
+    # Neighbourhood sizes (valid points sort first, invalid ones sit at +inf).
+    s_last = s.permute(0, 2, 3, 1).contiguous()
+    upper = torch.searchsorted(s_last, s_last + radius, right=True)
+    lower = torch.searchsorted(s_last, s_last - radius, right=False)
+    count = (upper - lower).permute(0, 3, 1, 2)
+    core = valid & (count >= min_pts)
+
+    # Clusters start at a core whose previous core lies more than radius below it.
+    prev_core = cummax_(torch.where(core, s, -inf), 1)
+    prev_core = torch.cat([torch.full_like(s[:, :1], -inf), prev_core[:, :-1]], 1)
+    start = core & (s - prev_core > radius)
+
+    next_core = rev_cummin_(torch.where(core, s, inf), 1)
+    near_left = valid & ~core & (s - prev_core <= radius)
+    near_right = valid & ~core & (next_core - s <= radius)
+    border = near_left | near_right
+    singleton = valid & ~core & ~border & (is_label | (not drop_noise))
+    opens = start | singleton
+    ids = opens.to(torch.int64).cumsum(1) - 1  # cluster of the last opening at or before i
+
+    if min_pts > 2:
+        # A border point between two clusters joins the one whose first core (in point order)
+        # comes first, as scikit-learn's expansion order does.
+        pos = torch.arange(p, device=dev).view(1, p, 1, 1)
+        code = torch.where(core, pos * 2 + start.to(torch.int64), torch.full_like(perm, 2 * p + 1))
+        next_code = rev_cummin_(code, 1)
+        right_id = ids + torch.remainder(next_code, 2)
+        seeds = torch.full((b_, p + 1, h, w), p, dtype=torch.int64, device=dev)
+        core_ids = torch.where(core, ids, torch.full_like(ids, p))
+        seeds.scatter_reduce_(1, core_ids, torch.where(core, perm, p), reduce="amin")
+        left_seed = seeds.gather(1, ids.clamp(0, p))
+        right_seed = seeds.gather(1, right_id.clamp(0, p))
+        take_right = near_right & (~near_left | (right_seed < left_seed))
+        ids = torch.where(border & take_right, right_id, ids)
+
+    member = core | border | singleton
+    slot = torch.where(member, ids, torch.full_like(ids, p))  # slot p collects the dropped
+
+    def fuse(values: Tensor) -> Tensor:
+        acc = torch.zeros(b_, p + 1, h, w, dtype=dt, device=dev)
+        return acc.scatter_add_(1, slot, torch.where(member, values, 0))[:, :p]
+
+    size = fuse(torch.ones_like(s))
+    total_w = fuse(w_all.gather(1, perm))
+    sum_mu = fuse(s.where(valid, 0))
+    sum_b = fuse(b_all.gather(1, perm))
+    label_slot = torch.where(is_label & member, slot, torch.full_like(slot, -1)).amax(1, keepdim=True)
+    slots = torch.arange(p, device=dev).view(1, p, 1, 1)
+    is_label_cluster = slots == label_slot
+    present = size > 0
+
+    # Order: label cluster first, then by total weight; ties to the smaller mu (lower slot).
+    rank_value = torch.where(is_label_cluster, inf, total_w).float().clamp_min(0)
+    keys = pack_order_key(rank_value, slots.expand_as(rank_value), present, p)
+    k_out = max_clusters if max_clusters is not None else int(present.sum(1).amax()) if present.numel() else 0
+    kk = min(k_out, p)
+    top = torch.topk(keys, kk, dim=1, sorted=True).values
+    order = unpack_order_index(top, p).clamp(0, p - 1)
+    keep = top >= 0
+
+    safe = size.clamp_min(1)
+    mean_w = (total_w / safe).gather(1, order)
+    mean_mu = (sum_mu / safe).gather(1, order)
+    mean_b = (sum_b / safe).gather(1, order)
+    mean_mu = torch.where(is_label_cluster.expand_as(size).gather(1, order), label.unsqueeze(1), mean_mu)
+    out = torch.stack(
+        [
+            torch.where(keep, mean_w, 0),
+            torch.where(keep, mean_mu, 0),
+            torch.where(keep, mean_b, 1),
+        ],
+        dim=2,
+    )
+    if kk < k_out:
+        pad = torch.zeros(b_, k_out - kk, 3, h, w, dtype=dt, device=dev)
+        pad[:, :, 2] = 1
+        out = torch.cat([out, pad], 1)
+    return out

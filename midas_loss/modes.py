@@ -1,0 +1,268 @@
+"""Mode separation of a probability volume: Algorithm 1 of MIDAS, vectorized.
+
+The paper's loop, per pixel, with ``p`` a distribution over bins d = 0..D-1::
+
+    while max(p) > eps:
+        l = r = argmax(p)                                  # first index of the maximum
+        while l-1 >= 0   and p[l] - p[l-1] > sigma: l -= 1
+        while r+1 <= D-1 and p[r] - p[r+1] > sigma: r += 1
+        w = sum(p[l..r]); mu = sum(p[d] / w * d); b = sum(p[d] / w * |d - mu|)
+        emit (w, mu, b); p[l..r] = 0
+
+How it is computed here without the loop
+----------------------------------------
+Call the edge (i, i+1) *ascending* when ``p[i+1] - p[i] > sigma`` and *descending* when
+``p[i] - p[i+1] > sigma``. A left walk crosses ascending edges only, a right walk descending
+edges only. Call bin m a *peak* when its left edge is not descending and its right edge is not
+ascending (bins 0 and D-1 lack that edge), and ``p[m] > eps``. Then, for ``sigma >= 0``:
+
+1. Every extraction starts at a peak, and every peak starts exactly one extraction: a bin that
+   is not a peak has a strictly higher neighbour it can be reached from, and the walk from the
+   top of that slope takes it along; a peak can never be taken along by another walk, because
+   walks cross only ascending (leftwards) or descending (rightwards) edges and a peak has neither
+   on the relevant side.
+2. So the extraction order is the peaks sorted by value, descending, ties to the smaller index
+   (``argmax`` returns the first maximum).
+3. The walk from peak m covers its *hill* ``[L(m), R(m)]``: the run of ascending edges ending at
+   m and the run of descending edges starting at m, both computed once on the original
+   distribution (zeroed bins would stop a walk at the same place or one bin further, into a
+   bin that has no mass left, which changes nothing).
+4. Two hills overlap in at most one bin, a strict valley ``v = R(c) = L(a)`` between peaks
+   c < a; it belongs to whichever of the two is extracted first. Because every peak ranked
+   before a kept peak is kept too, this is decided among the kept peaks alone.
+5. ``w``, ``mu`` and ``b`` of the interval follow from prefix sums of ``p`` and ``d * p``
+   (float64); ``b`` splits the interval at ``floor(mu)``.
+
+The edge and peak tests are done in the input's dtype (as the loop on that array would); the
+sums in float64. Results match the loop to float64 rounding (tests compare with a plain numpy
+implementation of the loop on adversarial and random volumes).
+
+Notes on the literal rule
+-------------------------
+With ``sigma = 1e-3`` a wide, smooth-topped peak whose top descends by less than ``sigma`` per
+bin is cut into several modes: each flat edge stops the walk. ``sigma = 0`` gives pure
+valley-to-valley modes (only exactly flat edges stop a walk). Noisy volumes produce many tiny
+one-bin modes in their tails; use ``max_modes`` to keep the strongest (extraction order is
+strength order, so a cap keeps exactly the first ``max_modes`` modes the loop would emit).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from ._checks import check_number, check_optional_int, check_volume
+from ._scan import cummax_, index_dtype, pack_order_key, rev_cummin_, unpack_order_index
+
+__all__ = ["count_modes", "find_modes"]
+
+#: Elements of the volume processed at once; bounds the extra memory of ``find_modes``.
+CHUNK_ELEMENTS = 1 << 21
+
+
+def _edges(x: Tensor, sigma: float) -> tuple[Tensor, Tensor]:
+    """Ascending / descending edge flags (B, D-1, h, W) in the input dtype's arithmetic."""
+    diff = x[:, 1:] - x[:, :-1]
+    return diff > sigma, diff < -sigma
+
+
+def _peaks(x: Tensor, asc: Tensor, desc: Tensor, eps: float) -> Tensor:
+    """Peak flags (B, D, h, W): left edge not descending, right edge not ascending, p > eps."""
+    peak = x > eps
+    peak[:, 1:] &= ~desc
+    peak[:, :-1] &= ~asc
+    return peak
+
+
+def _row_chunks(b: int, d: int, h: int, w: int) -> list[tuple[int, int]]:
+    rows = max(1, CHUNK_ELEMENTS // max(1, b * d * w))
+    return [(r, min(h, r + rows)) for r in range(0, h, rows)]
+
+
+def _order_peaks(x: Tensor, peak: Tensor, k: int) -> tuple[Tensor, Tensor]:
+    """Indices (B, k, h, W) of the first ``k`` peaks in extraction order, and their validity."""
+    d = x.shape[1]
+    kk = min(k, d)
+    if x.dtype == torch.float64:
+        # No room to pack a float64 with its index: a stable sort keeps index order on ties.
+        key = torch.where(peak, x, torch.full_like(x, -1.0))
+        val, idx = torch.sort(key, dim=1, descending=True, stable=True)
+        idx, valid = idx[:, :kk], val[:, :kk] >= 0
+    else:
+        bins = torch.arange(d, device=x.device).view(1, d, 1, 1)
+        key = pack_order_key(x, bins, peak, d)
+        top = torch.topk(key, kk, dim=1, sorted=True).values
+        idx, valid = unpack_order_index(top, d), top >= 0
+    if kk < k:
+        pad = (0, 0, 0, 0, 0, k - kk)
+        idx = torch.nn.functional.pad(idx, pad)
+        valid = torch.nn.functional.pad(valid, pad)
+    return torch.where(valid, idx, torch.zeros_like(idx)), valid
+
+
+def _chunk_modes(x: Tensor, eps: float, sigma: float, k: int | None) -> Tensor:
+    """Modes of one chunk; ``k=None`` keeps all of them (K = the chunk's largest count)."""
+    b, d, h, w = x.shape
+    out_dtype = torch.promote_types(x.dtype, torch.float32)
+    asc, desc = _edges(x, sigma)
+    peak = _peaks(x, asc, desc, eps)
+    if k is None:
+        k = int(peak.sum(1).amax()) if peak.numel() else 0
+    if k == 0:
+        return _empty_params(b, 0, h, w, x.device, out_dtype)
+
+    # Hill ends: last bin <= i that starts an ascending run, first bin >= i that ends a
+    # descending run.
+    itype = index_dtype(d)
+    bins = torch.arange(d, device=x.device, dtype=itype).view(1, d, 1, 1)
+    left = bins.expand(b, d, h, w).clone()
+    left[:, 1:].masked_fill_(asc, 0)
+    cummax_(left, 1)
+    right = bins.expand(b, d, h, w).clone()
+    right[:, :-1].masked_fill_(desc, d - 1)
+    rev_cummin_(right, 1)
+    del asc, desc
+
+    idx, valid = _order_peaks(x, peak, k)
+    del peak
+    lo = left.gather(1, idx).to(torch.int64)
+    hi = right.gather(1, idx).to(torch.int64)
+    del left, right
+
+    # A valley shared with a peak extracted earlier belongs to that peak.
+    lost_lo = torch.zeros_like(valid)
+    lost_hi = torch.zeros_like(valid)
+    for j in range(1, k):
+        earlier = valid[:, :j]
+        lost_lo[:, j] = (earlier & (hi[:, :j] == lo[:, j : j + 1])).any(1)
+        lost_hi[:, j] = (earlier & (lo[:, :j] == hi[:, j : j + 1])).any(1)
+    lo = lo + lost_lo.to(torch.int64)
+    hi = hi - lost_hi.to(torch.int64)
+
+    # Interval sums from prefix sums S[i] = sum_{d < i}.
+    xd = x.to(torch.float64)
+    zero = xd.new_zeros(b, 1, h, w)
+    s0 = torch.cat([zero, xd.cumsum(1)], 1)
+    dd = torch.arange(d, device=x.device, dtype=torch.float64).view(1, d, 1, 1)
+    s1 = torch.cat([zero, (xd * dd).cumsum(1)], 1)
+    del xd
+    w0 = s0.gather(1, hi + 1) - s0.gather(1, lo)
+    w1 = s1.gather(1, hi + 1) - s1.gather(1, lo)
+    # Prefix sums lose mass below ~1e-16 of the pixel's total; such a mode (possible only with
+    # eps ~ 0) falls back to its peak bin rather than 0 / 0.
+    has_mass = valid & (w0 > 0)
+    w0 = w0.clamp_min(0.0)
+    safe_w = torch.where(has_mass, w0, torch.ones_like(w0))
+    mu = torch.where(has_mass, w1 / safe_w, idx.to(torch.float64))
+    split = torch.minimum(torch.maximum(mu.floor().to(torch.int64), lo - 1), hi) + 1
+    l0 = s0.gather(1, split) - s0.gather(1, lo)
+    l1 = s1.gather(1, split) - s1.gather(1, lo)
+    spread = (mu * l0 - l1) + ((w1 - l1) - mu * (w0 - l0))
+    scale = (spread / safe_w).clamp_min(0.0)
+
+    params = torch.stack(
+        [
+            torch.where(valid, w0, torch.zeros_like(w0)),
+            torch.where(valid, mu, torch.zeros_like(mu)),
+            torch.where(valid, scale, torch.ones_like(scale)),
+        ],
+        dim=2,
+    )
+    return params.to(out_dtype)
+
+
+def _empty_params(b: int, k: int, h: int, w: int, device: torch.device, dtype: torch.dtype) -> Tensor:
+    out = torch.zeros(b, k, 3, h, w, device=device, dtype=dtype)
+    out[:, :, 2] = 1
+    return out
+
+
+def _check_thresholds(eps: float, sigma: float) -> None:
+    check_number("eps", eps, minimum=0.0)
+    check_number("sigma", sigma, minimum=0.0)
+
+
+def find_modes(
+    prob: Tensor,
+    *,
+    eps: float = 1e-3,
+    sigma: float = 1e-3,
+    max_modes: int | None = None,
+    check_values: bool = True,
+) -> Tensor:
+    """Separate each pixel's distribution into modes (Algorithm 1 of MIDAS).
+
+    Exactly the paper's loop (see the module docstring), vectorized over all pixels and
+    processed in row chunks of about :data:`CHUNK_ELEMENTS` volume elements.
+
+    Args:
+        prob: Probability volume over disparity bins d = 0..D-1. It need not be normalised;
+            it must be finite and non-negative.
+        eps: The loop stops when the remaining peak is ``<= eps``.
+        sigma: A walk continues while the distribution descends by more than ``sigma`` per bin.
+        max_modes: Keep only the first ``max_modes`` modes of each pixel (extraction order,
+            i.e. the strongest peaks). The output then has exactly ``K = max_modes`` slots.
+            ``None`` keeps every mode; ``K`` is then the largest count over all pixels.
+        check_values: Validate finiteness and signs (one device sync). Turn off in hot loops
+            where the volume is known to be valid.
+
+    Returns:
+        Mode parameters, channels (w, mu, b) in extraction order; unused slots are (0, 0, 1).
+        float32 for float16/bfloat16 input (mu needs more than half precision), else the
+        input's dtype; on the input's device.
+
+    Raises:
+        TypeError: ``prob`` is not a floating tensor.
+        ValueError: wrong rank, NaN/inf or negative values, negative ``eps``/``sigma``.
+
+    Shape:
+        - prob: (B, D, H, W)
+        - output: (B, K, 3, H, W)
+
+    Example:
+        >>> p = torch.tensor([0.0, 0.2, 0.6, 0.2, 0.0]).view(1, 5, 1, 1)
+        >>> find_modes(p)[0, :, :, 0, 0]
+        tensor([[1.0000, 2.0000, 0.4000]])
+    """
+    prob = check_volume("prob", prob, check_values=check_values)
+    _check_thresholds(eps, sigma)
+    max_modes = check_optional_int("max_modes", max_modes, minimum=1)
+    b, d, h, w = prob.shape
+    parts = [_chunk_modes(prob[:, :, r0:r1], eps, sigma, max_modes) for r0, r1 in _row_chunks(b, d, h, w)]
+    out_dtype = torch.promote_types(prob.dtype, torch.float32)
+    if not parts:
+        return _empty_params(b, max_modes or 0, h, w, prob.device, out_dtype)
+    k = max(p.shape[1] for p in parts)
+    padded = [
+        torch.cat([p, _empty_params(b, k - p.shape[1], p.shape[3], w, prob.device, out_dtype)], 1)
+        if p.shape[1] < k
+        else p
+        for p in parts
+    ]
+    return torch.cat(padded, dim=3)
+
+
+def count_modes(prob: Tensor, *, eps: float = 1e-3, sigma: float = 1e-3) -> Tensor:
+    """Number of modes Algorithm 1 finds at each pixel (without computing them).
+
+    Args:
+        prob: Probability volume.
+        eps: Peak threshold, as in :func:`find_modes`.
+        sigma: Descent threshold, as in :func:`find_modes`.
+
+    Returns:
+        int64 counts.
+
+    Shape:
+        - prob: (B, D, H, W)
+        - output: (B, H, W)
+    """
+    prob = check_volume("prob", prob)
+    _check_thresholds(eps, sigma)
+    b, d, h, w = prob.shape
+    counts = []
+    for r0, r1 in _row_chunks(b, d, h, w):
+        x = prob[:, :, r0:r1]
+        asc, desc = _edges(x, sigma)
+        counts.append(_peaks(x, asc, desc, eps).sum(1))
+    return torch.cat(counts, dim=1) if counts else prob.new_zeros(b, 0, w, dtype=torch.int64)

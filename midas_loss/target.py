@@ -1,0 +1,192 @@
+"""MIDAS ground-truth construction: ensemble volumes + label -> mixture-of-Laplacians parameters."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+
+from ._checks import check_choice, check_disparity, check_members, check_number, check_optional_int
+from .clustering import cluster_modes
+from .modes import find_modes
+from .presets import PRESETS, Preset
+
+__all__ = ["DEFAULT_MAX_MODES", "MidasTarget", "midas_target"]
+
+#: Default cap on the modes kept per member and pixel (paper preset). Chosen by measurement:
+#: see ``benchmarks/max_modes_study.py`` and the README section "Choosing max_modes".
+DEFAULT_MAX_MODES = 8
+
+
+def midas_target(
+    member_probs: Sequence[Tensor] | Tensor,
+    disp: Tensor,
+    *,
+    eps: float = 1e-3,
+    sigma: float = 1e-3,
+    radius: float = 3.0,
+    min_pts: int = 2,
+    label_weight: float = 1.0,
+    label_scale: float = 0.8,
+    max_modes: int | None = DEFAULT_MAX_MODES,
+    max_clusters: int | None = None,
+    drop_noise: bool = True,
+    preset: Preset = "paper",
+    check_values: bool = True,
+) -> Tensor:
+    """Build MIDAS target parameters from an ensemble's probability volumes and the label.
+
+    ``preset="paper"``: each member's modes by Algorithm 1 (:func:`~midas_loss.find_modes`,
+    keeping the ``max_modes`` strongest per pixel), then DBSCAN with the label point and
+    cluster means (:func:`~midas_loss.cluster_modes`).
+
+    ``preset="official"``: the rules of the authors' release (five extraction rounds per member
+    on a precomputed edge map, greedy chain clustering with the label point counted three
+    times, five output slots, label cluster mu not reset). ``max_modes``, ``max_clusters``,
+    ``sigma`` and ``drop_noise`` do not apply to it; the release's training-time correction of
+    slot 0 is :func:`~midas_loss.official_label_correction`, applied by the loss.
+
+    Args:
+        member_probs: M probability volumes of one shape, or one stacked tensor.
+        disp: Ground-truth disparity in bins (the volumes' resolution). Non-finite or
+            out-of-range labels give empty targets (masked downstream).
+        eps: Algorithm 1's peak threshold.
+        sigma: Algorithm 1's descent threshold.
+        radius: DBSCAN radius along mu.
+        min_pts: DBSCAN minimum neighbourhood size (the point itself included).
+        label_weight: Weight of the label point.
+        label_scale: Laplace scale of the label point.
+        max_modes: Modes kept per member and pixel (``None``: all; exact but slow and large).
+        max_clusters: Output slots (``None``: as many as the busiest pixel needs).
+        drop_noise: Drop DBSCAN noise (``False``: the ablation without filtering).
+        preset: ``"paper"`` or ``"official"``.
+        check_values: Validate that the volumes are finite and non-negative (one sync).
+
+    Returns:
+        Mode parameters (w, mu, b), label cluster in slot 0.
+
+    Shape:
+        - member_probs: M x (B, D, H, W) or (M, B, D, H, W)
+        - disp: (B, H, W)
+        - output: (B, K', 3, H, W)
+    """
+    check_choice("preset", preset, PRESETS)
+    members = check_members("member_probs", member_probs, check_values=check_values)
+    b, d, h, w = members[0].shape
+    disp = check_disparity("disp", disp, b, h, w)
+    if disp.device != members[0].device:
+        raise ValueError(f"disp: expected device {members[0].device} (that of the volumes), got {disp.device}")
+    if preset == "official":
+        from ._official import official_cluster_modes, official_find_modes
+
+        modes = [official_find_modes(m, eps=eps) for m in members]
+        return official_cluster_modes(
+            torch.cat(modes, 1),
+            disp,
+            radius=radius,
+            min_pts=min_pts,
+            label_weight=label_weight,
+            label_scale=label_scale,
+        )
+    modes = [find_modes(m, eps=eps, sigma=sigma, max_modes=max_modes, check_values=False) for m in members]
+    return cluster_modes(
+        modes,
+        disp,
+        d,
+        radius=radius,
+        min_pts=min_pts,
+        label_weight=label_weight,
+        label_scale=label_scale,
+        max_clusters=max_clusters,
+        drop_noise=drop_noise,
+    )
+
+
+class MidasTarget(nn.Module):
+    """Module form of :func:`midas_target`: holds the hyper-parameters.
+
+    Args:
+        eps: Algorithm 1's peak threshold.
+        sigma: Algorithm 1's descent threshold.
+        radius: DBSCAN radius along mu.
+        min_pts: DBSCAN minimum neighbourhood size.
+        label_weight: Weight of the label point.
+        label_scale: Laplace scale of the label point.
+        max_modes: Modes kept per member and pixel (``None``: all).
+        max_clusters: Output slots (``None``: as many as needed).
+        drop_noise: Drop DBSCAN noise.
+        preset: ``"paper"`` or ``"official"``.
+
+    Shape:
+        - member_probs: M x (B, D, H, W) or (M, B, D, H, W)
+        - disp: (B, H, W)
+        - output: (B, K', 3, H, W)
+
+    Example:
+        >>> members = [torch.softmax(torch.randn(1, 48, 4, 4), 1) for _ in range(3)]
+        >>> disp = torch.full((1, 4, 4), 20.0)
+        >>> params = MidasTarget()(members, disp)
+        >>> params.shape[2], bool((params[:, 0, 1] == 20.0).all())
+        (3, True)
+    """
+
+    def __init__(
+        self,
+        *,
+        eps: float = 1e-3,
+        sigma: float = 1e-3,
+        radius: float = 3.0,
+        min_pts: int = 2,
+        label_weight: float = 1.0,
+        label_scale: float = 0.8,
+        max_modes: int | None = DEFAULT_MAX_MODES,
+        max_clusters: int | None = None,
+        drop_noise: bool = True,
+        preset: Preset = "paper",
+    ) -> None:
+        super().__init__()
+        check_choice("preset", preset, PRESETS)
+        check_number("eps", eps, minimum=0.0)
+        check_number("sigma", sigma, minimum=0.0)
+        check_number("radius", radius, minimum=0.0)
+        check_number("min_pts", min_pts, minimum=1, integer=True)
+        check_number("label_weight", label_weight, minimum=0.0, strict_min=True)
+        check_number("label_scale", label_scale, minimum=0.0, strict_min=True)
+        check_optional_int("max_modes", max_modes)
+        check_optional_int("max_clusters", max_clusters)
+        self.eps = eps
+        self.sigma = sigma
+        self.radius = radius
+        self.min_pts = min_pts
+        self.label_weight = label_weight
+        self.label_scale = label_scale
+        self.max_modes = max_modes
+        self.max_clusters = max_clusters
+        self.drop_noise = bool(drop_noise)
+        self.preset: Preset = preset
+
+    @property
+    def hparams(self) -> dict[str, Any]:
+        """All hyper-parameters as a JSON-serialisable dict (for cache metadata)."""
+        return {
+            "preset": self.preset,
+            "eps": self.eps,
+            "sigma": self.sigma,
+            "radius": self.radius,
+            "min_pts": self.min_pts,
+            "label_weight": self.label_weight,
+            "label_scale": self.label_scale,
+            "max_modes": self.max_modes,
+            "max_clusters": self.max_clusters,
+            "drop_noise": self.drop_noise,
+        }
+
+    def extra_repr(self) -> str:
+        return ", ".join(f"{k}={v!r}" for k, v in self.hparams.items())
+
+    @torch.no_grad()
+    def forward(self, member_probs: Sequence[Tensor] | Tensor, disp: Tensor) -> Tensor:
+        """See :func:`midas_target`."""
+        return midas_target(member_probs, disp, **self.hparams)

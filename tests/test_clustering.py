@@ -1,0 +1,156 @@
+"""cluster_modes against scikit-learn's DBSCAN, pixel by pixel."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from _reference import cluster_reference
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from midas_loss import cluster_modes
+
+RNG = np.random.default_rng(7)
+
+
+def random_modes(b: int, n: int, h: int, w: int, d: int, *, grid: float | None = 0.5) -> np.ndarray:
+    m = np.zeros((b, n, 3, h, w))
+    m[:, :, 0] = RNG.uniform(0, 1, (b, n, h, w)) * (RNG.uniform(size=(b, n, h, w)) > 0.3)
+    mu = RNG.uniform(0, d, (b, n, h, w))
+    m[:, :, 1] = np.round(mu / grid) * grid if grid else mu  # a grid makes ties and exact gaps
+    m[:, :, 2] = RNG.uniform(0.2, 3, (b, n, h, w))
+    return m
+
+
+def compare(m: np.ndarray, disp: np.ndarray, d: int, **kw) -> None:
+    got = cluster_modes(torch.from_numpy(m), torch.from_numpy(disp), d, **kw).double().numpy()
+    b_, n, _, h, w = m.shape
+    ref_kw = {k: v for k, v in kw.items() if k != "max_clusters"}
+    for b in range(b_):
+        for y in range(h):
+            for x in range(w):
+                ref = cluster_reference([tuple(m[b, k, :, y, x]) for k in range(n)], disp[b, y, x], d, **ref_kw)
+                if kw.get("max_clusters"):
+                    ref = ref[: kw["max_clusters"]]
+                g = got[b, :, :, y, x]
+                assert g.shape[0] >= len(ref)
+                if ref:
+                    np.testing.assert_allclose(g[: len(ref)], np.array(ref), atol=1e-9, err_msg=f"pixel {b, y, x}")
+                assert (g[len(ref) :, 0] == 0).all() and (g[len(ref) :, 2] == 1).all()
+
+
+@pytest.mark.parametrize("min_pts", [1, 2, 3, 5])
+@pytest.mark.parametrize("drop_noise", [True, False])
+@pytest.mark.parametrize("grid", [0.5, None])
+def test_matches_sklearn(min_pts: int, drop_noise: bool, grid: float | None) -> None:
+    d = 48
+    m = random_modes(2, 12, 4, 5, d, grid=grid)
+    disp = RNG.uniform(-2, d + 2, (2, 4, 5))
+    disp[0, 0, 0] = np.nan
+    disp[1, 0, 0] = np.inf
+    compare(m, disp, d, min_pts=min_pts, drop_noise=drop_noise)
+
+
+@pytest.mark.parametrize("radius", [0.25, 1.0, 3.0, 10.0])
+def test_radius(radius: float) -> None:
+    m = random_modes(1, 20, 3, 3, 96)
+    compare(m, RNG.uniform(0, 96, (1, 3, 3)), 96, radius=radius)
+
+
+def test_label_parameters() -> None:
+    m = random_modes(1, 9, 3, 3, 64)
+    compare(m, RNG.uniform(0, 64, (1, 3, 3)), 64, label_weight=2.5, label_scale=1.7)
+
+
+def test_max_clusters_keeps_label_and_heaviest() -> None:
+    m = random_modes(1, 30, 4, 4, 192, grid=None)
+    disp = RNG.uniform(0, 192, (1, 4, 4))
+    compare(m, disp, 192, max_clusters=2, drop_noise=False)
+    out = cluster_modes(torch.from_numpy(m), torch.from_numpy(disp), 192, max_clusters=2)
+    assert out.shape[1] == 2
+    torch.testing.assert_close(out[:, 0, 1], torch.from_numpy(disp))
+
+
+@pytest.mark.parametrize("right_first", [True, False])
+def test_border_point_goes_to_first_seeded_cluster(right_first: bool) -> None:
+    # min_pts = 4: clusters {0, 0, 0, 0.5} and {6.5, 7, 7, 7}; 3.5 has 3 neighbours (a border
+    # point) and reaches one core of each. scikit-learn gives it to the cluster seeded first.
+    left = [(0.5, 0.0, 1.0)] * 3 + [(0.5, 0.5, 1.0)]
+    right = [(0.4, 6.5, 2.0)] + [(0.4, 7.0, 2.0)] * 3
+    pts = (right + left if right_first else left + right) + [(0.9, 3.5, 0.3)]
+    m = np.array(pts, dtype=np.float64)[None, :, :, None, None]
+    disp = np.array([[[30.0]]])
+    compare(m, disp, 48, min_pts=4)
+    out = cluster_modes(torch.from_numpy(m), torch.from_numpy(disp), 48, min_pts=4)[0, :, :, 0, 0]
+    joined = out[1]  # the cluster that took the border point is the heavier one either way
+    assert joined[0] == pytest.approx((0.4 * 4 + 0.9) / 5 if right_first else (0.5 * 4 + 0.9) / 5)
+
+
+def test_label_alone_and_noise_dropped() -> None:
+    m = np.zeros((1, 3, 3, 1, 1))
+    m[0, :, :, 0, 0] = [[0.6, 10.0, 1.0], [0.3, 11.0, 2.0], [0.1, 30.0, 0.5]]
+    out = cluster_modes(torch.from_numpy(m), torch.tensor([[[40.0]]], dtype=torch.float64), 48)
+    # the label stands alone at 40; (10, 11) form a cluster; 30 is noise.
+    np.testing.assert_allclose(out[0, :, :, 0, 0].numpy(), [[1.0, 40.0, 0.8], [0.45, 10.5, 1.5]])
+
+
+def test_invalid_labels_give_empty_pixels() -> None:
+    m = random_modes(1, 6, 1, 4, 32)
+    disp = torch.tensor([[[float("nan"), -1.0, 32.0, float("inf")]]], dtype=torch.float64)
+    out = cluster_modes(torch.from_numpy(m), disp, 32)
+    assert (out[:, :, 0] == 0).all() and (out[:, :, 2] == 1).all()
+
+
+def test_sequence_input_equals_concatenation() -> None:
+    a, b = random_modes(1, 4, 2, 2, 32), random_modes(1, 5, 2, 2, 32)
+    disp = torch.full((1, 2, 2), 12.0, dtype=torch.float64)
+    one = cluster_modes(torch.from_numpy(np.concatenate([a, b], 1)), disp, 32)
+    two = cluster_modes([torch.from_numpy(a), torch.from_numpy(b)], disp, 32)
+    torch.testing.assert_close(one, two)
+
+
+def test_float32_and_half_inputs() -> None:
+    m = torch.from_numpy(random_modes(1, 8, 3, 3, 48))
+    disp = torch.full((1, 3, 3), 20.0)
+    ref = cluster_modes(m, disp.double(), 48)
+    torch.testing.assert_close(cluster_modes(m.float(), disp, 48), ref.float(), atol=1e-5, rtol=0)
+    half = cluster_modes(m.half(), disp.half(), 48)
+    assert half.dtype == torch.float32 and torch.isfinite(half).all()
+
+
+@given(
+    st.lists(st.tuples(st.floats(0.01, 1), st.integers(0, 40).map(float), st.floats(0.1, 3)), min_size=0, max_size=12),
+    st.integers(0, 40).map(float),
+    st.integers(1, 4),
+)
+@settings(max_examples=150, deadline=None)
+def test_property_matches_sklearn_on_integer_grid(points, label, min_pts) -> None:
+    n = max(len(points), 1)
+    m = np.zeros((1, n, 3, 1, 1))
+    for i, p in enumerate(points):
+        m[0, i, :, 0, 0] = p
+    compare(m, np.array([[[label]]]), 48, min_pts=min_pts)
+
+
+class TestErrors:
+    def test_params_shape(self) -> None:
+        with pytest.raises(ValueError, match=r"modes: expected 3 channels \(w, mu, b\)"):
+            cluster_modes(torch.zeros(1, 4, 2, 3, 3), torch.zeros(1, 3, 3), 8)
+
+    def test_disp_shape(self) -> None:
+        with pytest.raises(ValueError, match=r"disp: expected shape \(B, H, W\) = \(1, 3, 3\), got \(1, 3, 4\)"):
+            cluster_modes(torch.zeros(1, 4, 3, 3, 3), torch.zeros(1, 3, 4), 8)
+
+    def test_member_mismatch(self) -> None:
+        with pytest.raises(ValueError, match=r"modes\[1\]: expected \(B, K, 3, H, W\) with B, H, W = 1, 3, 3"):
+            cluster_modes([torch.zeros(1, 4, 3, 3, 3), torch.zeros(1, 4, 3, 3, 2)], torch.zeros(1, 3, 3), 8)
+
+    def test_hyper_parameters(self) -> None:
+        m, d = torch.zeros(1, 2, 3, 1, 1), torch.zeros(1, 1, 1)
+        with pytest.raises(ValueError, match="radius: expected a value >= 0.0, got -1"):
+            cluster_modes(m, d, 8, radius=-1)
+        with pytest.raises(ValueError, match="min_pts: expected a value >= 1, got 0"):
+            cluster_modes(m, d, 8, min_pts=0)
+        with pytest.raises(ValueError, match="label_scale: expected a value > 0.0, got 0"):
+            cluster_modes(m, d, 8, label_scale=0)

@@ -1,0 +1,208 @@
+"""find_modes (Algorithm 1) against a literal per-pixel numpy loop."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from _reference import algorithm1, find_modes_reference
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+import midas_loss.modes as modes_mod
+from midas_loss import count_modes, find_modes
+
+RNG = np.random.default_rng(1234)
+
+
+def random_volume(b: int, d: int, h: int, w: int, *, noise: float = 0.01, peaks: int = 3) -> np.ndarray:
+    bins = np.arange(d)[None, :, None, None]
+    vol = np.zeros((b, d, h, w))
+    for _ in range(peaks):
+        mu = RNG.uniform(-2, d + 2, (b, 1, h, w))
+        scale = RNG.uniform(0.3, 8, (b, 1, h, w))
+        amp = RNG.uniform(0.05, 1, (b, 1, h, w))
+        vol += amp * np.exp(-np.abs(bins - mu) / scale)
+    vol += RNG.uniform(0, noise, vol.shape)
+    return vol / vol.sum(1, keepdims=True)
+
+
+def assert_matches(vol: np.ndarray, *, atol: float, **kw) -> None:
+    ref = find_modes_reference(vol, **kw)
+    got = find_modes(torch.from_numpy(vol), **kw).double().numpy()
+    assert got.shape == ref.shape
+    np.testing.assert_allclose(got, ref, rtol=0, atol=atol)
+
+
+@pytest.mark.parametrize("d", [1, 2, 5, 48, 192, 257, 400])
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_random_volumes_match_loop(d: int, dtype) -> None:
+    vol = random_volume(2, d, 3, 3).astype(dtype)
+    assert_matches(vol, atol=1e-9 if dtype == np.float64 else 2e-5 * max(d, 1))
+
+
+@pytest.mark.parametrize("sigma", [0.0, 1e-3, 0.02])
+@pytest.mark.parametrize("eps", [0.0, 1e-3, 0.05])
+def test_thresholds_match_loop(eps: float, sigma: float) -> None:
+    vol = random_volume(1, 64, 4, 4, noise=0.02)
+    assert_matches(vol, atol=1e-9, eps=eps, sigma=sigma)
+
+
+ADVERSARIAL = {
+    "plateau": [0, 0.3, 0.3, 0.1, 0.1, 0.2, 0.2, 0, 0.5, 0.5, 0.5],
+    "ties_far_apart": [0.4, 0.1, 0.0, 0.1, 0.4, 0.0],
+    "spike": [0, 0, 0, 1.0, 0, 0, 0],
+    "edge_left": [0.9, 0.05, 0.03, 0.02, 0, 0],
+    "edge_right": [0, 0, 0.02, 0.03, 0.05, 0.9],
+    "both_edges": [0.5, 0.0, 0.0, 0.0, 0.5],
+    "flat_below_eps": [0.0005] * 8,
+    "all_zero": [0.0] * 6,
+    "valley_shared": [0.1, 0.5, 0.2, 0.05, 0.3, 0.6, 0.2],
+    "valley_tie": [0.1, 0.4, 0.1, 0.4, 0.1],
+    "staircase": [0.1, 0.1005, 0.101, 0.1015, 0.2, 0.3],
+    "sawtooth": [0.2, 0.05, 0.2, 0.05, 0.2, 0.05, 0.2],
+}
+
+
+@pytest.mark.parametrize("name", sorted(ADVERSARIAL))
+def test_adversarial_shapes(name: str) -> None:
+    p = np.array(ADVERSARIAL[name], dtype=np.float64)
+    assert_matches(p.reshape(1, -1, 1, 1), atol=1e-12)
+
+
+def test_wide_smooth_peak_is_cut_by_literal_sigma() -> None:
+    d = np.arange(192)
+    p = np.exp(-(((d - 96) / 40.0) ** 2))
+    p /= p.sum()
+    cut = find_modes(torch.from_numpy(p).view(1, -1, 1, 1))
+    whole = find_modes(torch.from_numpy(p).view(1, -1, 1, 1), sigma=0.0)
+    assert cut.shape[1] > 1  # the flat top stops the walk at sigma = 1e-3
+    assert whole.shape[1] == 1 and whole[0, 0, 0, 0, 0] == pytest.approx(1.0)
+    assert_matches(p.reshape(1, -1, 1, 1), atol=1e-9)
+
+
+def test_spike_has_zero_scale_and_known_values() -> None:
+    p = torch.zeros(1, 10, 1, 1, dtype=torch.float64)
+    p[0, 4] = 0.7
+    p[0, 8] = 0.3
+    out = find_modes(p)[0, :, :, 0, 0]
+    torch.testing.assert_close(out, torch.tensor([[0.7, 4.0, 0.0], [0.3, 8.0, 0.0]], dtype=torch.float64))
+
+
+def test_max_modes_keeps_first_in_extraction_order() -> None:
+    vol = random_volume(1, 96, 5, 5, noise=0.03)
+    full = find_modes(torch.from_numpy(vol))
+    capped = find_modes(torch.from_numpy(vol), max_modes=3)
+    assert capped.shape[1] == 3
+    torch.testing.assert_close(capped, full[:, :3])
+    wide = find_modes(torch.from_numpy(vol), max_modes=full.shape[1] + 4)
+    torch.testing.assert_close(wide[:, : full.shape[1]], full)
+    assert (wide[:, full.shape[1] :, 0] == 0).all() and (wide[:, full.shape[1] :, 2] == 1).all()
+
+
+def test_chunking_does_not_change_results(monkeypatch: pytest.MonkeyPatch) -> None:
+    vol = torch.from_numpy(random_volume(2, 40, 7, 5))
+    whole = find_modes(vol)
+    monkeypatch.setattr(modes_mod, "CHUNK_ELEMENTS", 40 * 5)  # one row per chunk
+    torch.testing.assert_close(find_modes(vol), whole)
+
+
+def test_count_modes_matches_loop() -> None:
+    vol = random_volume(1, 48, 3, 4)
+    counts = count_modes(torch.from_numpy(vol))
+    for y in range(3):
+        for x in range(4):
+            assert counts[0, y, x] == len(algorithm1(vol[0, :, y, x]))
+
+
+def test_float16_matches_loop_in_float16() -> None:
+    vol = random_volume(1, 48, 4, 4).astype(np.float16)
+    out = find_modes(torch.from_numpy(vol))
+    assert out.dtype == torch.float32
+    ref = find_modes_reference(vol)  # numpy loop in float16 arithmetic
+    assert out.shape == ref.shape
+    np.testing.assert_allclose(out.numpy(), ref, atol=2e-5 * 48)
+
+
+def test_bfloat16_matches_loop_in_bfloat16() -> None:
+    vol = torch.from_numpy(random_volume(1, 48, 4, 4)).to(torch.bfloat16)
+
+    def sub(a: float, b: float) -> float:
+        return float(torch.tensor(a, dtype=torch.bfloat16) - torch.tensor(b, dtype=torch.bfloat16))
+
+    out = find_modes(vol)
+    ref = find_modes_reference(vol.float().numpy(), sub=sub)
+    assert out.dtype == torch.float32 and out.shape == ref.shape
+    np.testing.assert_allclose(out.numpy(), ref, atol=2e-5 * 48)
+
+
+def test_output_follows_device_and_float_dtype() -> None:
+    vol = torch.from_numpy(random_volume(1, 16, 2, 2)).float()
+    out = find_modes(vol)
+    assert out.dtype == torch.float32 and out.device == vol.device
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_cuda_matches_cpu() -> None:
+    vol = torch.from_numpy(random_volume(2, 192, 8, 8)).float()
+    torch.testing.assert_close(find_modes(vol.cuda()).cpu(), find_modes(vol), atol=1e-5, rtol=0)
+
+
+def test_empty_image() -> None:
+    out = find_modes(torch.zeros(1, 8, 0, 3), max_modes=2)
+    assert out.shape == (1, 2, 3, 0, 3)
+
+
+@given(
+    st.lists(st.sampled_from([0.0, 0.001, 0.002, 0.01, 0.05, 0.1, 0.3]), min_size=1, max_size=24),
+    st.sampled_from([0.0, 1e-3, 0.01]),
+)
+@settings(max_examples=150, deadline=None)
+def test_property_matches_loop_on_quantised_values(values: list[float], sigma: float) -> None:
+    # Few distinct values: many ties, plateaus and exactly-flat edges.
+    p = np.array(values, dtype=np.float64).reshape(1, -1, 1, 1)
+    assert_matches(p, atol=1e-12, sigma=sigma)
+
+
+@given(st.lists(st.floats(0, 1), min_size=2, max_size=40))
+@settings(max_examples=100, deadline=None)
+def test_property_weights_partition_mass(values: list[float]) -> None:
+    p = torch.tensor(values, dtype=torch.float64).view(1, -1, 1, 1)
+    out = find_modes(p, eps=0.0, sigma=0.0)
+    # With eps = 0 every bin of positive mass is extracted exactly once.
+    assert float(out[0, :, 0].sum()) == pytest.approx(float(p.sum()), abs=1e-12)
+    assert (out[0, :, 2] >= 0).all()
+
+
+class TestErrors:
+    def test_rank(self) -> None:
+        with pytest.raises(ValueError, match=r"prob: expected a 4-D tensor \(B, D, H, W\), got shape \(8, 2, 2\)"):
+            find_modes(torch.rand(8, 2, 2))
+
+    def test_dtype(self) -> None:
+        with pytest.raises(TypeError, match="prob: expected a floating-point tensor.*got dtype torch.int64"):
+            find_modes(torch.ones(1, 4, 2, 2, dtype=torch.int64))
+
+    def test_nan(self) -> None:
+        p = torch.rand(1, 4, 2, 2)
+        p[0, 1, 0, 0] = float("nan")
+        with pytest.raises(ValueError, match="prob: expected finite values, got 1 NaN/inf"):
+            find_modes(p)
+
+    def test_negative(self) -> None:
+        p = torch.rand(1, 4, 2, 2)
+        p[0, 1, 0, 0] = -0.5
+        with pytest.raises(ValueError, match="prob: expected non-negative probabilities, got minimum -0.5"):
+            find_modes(p)
+
+    def test_thresholds(self) -> None:
+        with pytest.raises(ValueError, match="sigma: expected a value >= 0.0, got -0.1"):
+            find_modes(torch.rand(1, 4, 2, 2), sigma=-0.1)
+        with pytest.raises(ValueError, match="max_modes: expected a value >= 1, got 0"):
+            find_modes(torch.rand(1, 4, 2, 2), max_modes=0)
+        with pytest.raises(TypeError, match="max_modes: expected an integer, got float 2.5"):
+            find_modes(torch.rand(1, 4, 2, 2), max_modes=2.5)
+
+    def test_tensor_type(self) -> None:
+        with pytest.raises(TypeError, match="prob: expected a torch.Tensor, got ndarray"):
+            find_modes(np.zeros((1, 4, 2, 2)))
