@@ -13,30 +13,39 @@ def index_dtype(n: int) -> torch.dtype:
     return torch.int16 if n < 2**15 - 1 else torch.int32
 
 
-def cummax_(x: Tensor, dim: int) -> Tensor:
-    """In-place inclusive running maximum along ``dim`` (log-step scan).
+def _log_scan(x: Tensor, dim: int, op, reverse: bool) -> Tensor:
+    """Inclusive running ``op`` along ``dim`` by ceil(log2(n)) shifted passes (ping-pong
+    buffers, no aliasing); returns a tensor holding the result (possibly ``x`` itself)."""
+    n = x.shape[dim]
+    step = 1
+    src, dst = x, None
+    while step < n:
+        if dst is None:
+            dst = torch.empty_like(x)
+        if reverse:
+            op(src.narrow(dim, 0, n - step), src.narrow(dim, step, n - step), out=dst.narrow(dim, 0, n - step))
+            dst.narrow(dim, n - step, step).copy_(src.narrow(dim, n - step, step))
+        else:
+            op(src.narrow(dim, step, n - step), src.narrow(dim, 0, n - step), out=dst.narrow(dim, step, n - step))
+            dst.narrow(dim, 0, step).copy_(src.narrow(dim, 0, step))
+        src, dst = dst, src
+        step *= 2
+    return src
+
+
+def running_max(x: Tensor, dim: int) -> Tensor:
+    """Inclusive running maximum along ``dim`` (log-step scan; may reuse ``x``'s memory).
 
     ``torch.cummax`` also computes arg-indices and is an order of magnitude slower on CPU for
     the small integer tensors used here; ceil(log2(n)) shifted maxima give the same values.
     """
-    n = x.shape[dim]
-    step = 1
-    while step < n:
-        head = x.narrow(dim, step, n - step)
-        head.copy_(torch.maximum(head, x.narrow(dim, 0, n - step)))
-        step *= 2
-    return x
+    return _log_scan(x, dim, torch.maximum, reverse=False)
 
 
-def rev_cummin_(x: Tensor, dim: int) -> Tensor:
-    """In-place inclusive running minimum along ``dim`` from the far end (log-step scan)."""
-    n = x.shape[dim]
-    step = 1
-    while step < n:
-        head = x.narrow(dim, 0, n - step)
-        head.copy_(torch.minimum(head, x.narrow(dim, step, n - step)))
-        step *= 2
-    return x
+def running_min_reversed(x: Tensor, dim: int) -> Tensor:
+    """Inclusive running minimum along ``dim`` from the far end (log-step scan; may reuse
+    ``x``'s memory)."""
+    return _log_scan(x, dim, torch.minimum, reverse=True)
 
 
 def pack_order_key(values: Tensor, index: Tensor, valid: Tensor, n: int) -> Tensor:

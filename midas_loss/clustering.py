@@ -35,9 +35,12 @@ import torch
 from torch import Tensor
 
 from ._checks import check_disparity, check_number, check_optional_int, check_params
-from ._scan import cummax_, pack_order_key, rev_cummin_, unpack_order_index
+from ._scan import pack_order_key, running_max, running_min_reversed, unpack_order_index
 
 __all__ = ["cluster_modes"]
+
+#: Point-pixels (B * (N + 1) * rows * W) clustered at once; bounds the extra memory.
+CHUNK_POINTS = 1 << 22
 
 
 def _as_points(modes: Tensor | Sequence[Tensor]) -> Tensor:
@@ -111,9 +114,47 @@ def cluster_modes(
         raise ValueError(f"disp: expected device {pts.device} (that of modes), got {disp.device}")
 
     dt = torch.promote_types(pts.dtype, torch.float32)
+    rows = max(1, CHUNK_POINTS // max(1, b_ * (n + 1) * w))
+    parts = [
+        _cluster_rows(
+            pts[..., r0 : r0 + rows, :].to(dt),
+            disp[:, r0 : r0 + rows].to(dt),
+            num_bins,
+            radius=radius,
+            min_pts=min_pts,
+            label_weight=label_weight,
+            label_scale=label_scale,
+            max_clusters=max_clusters,
+            drop_noise=drop_noise,
+        )
+        for r0 in range(0, h, rows)
+    ]
+    k_out = max_clusters if max_clusters is not None else max((q.shape[1] for q in parts), default=0)
+    out = torch.zeros(b_, k_out, 3, h, w, dtype=dt, device=pts.device)
+    out[:, :, 2] = 1
+    r0 = 0
+    for q in parts:
+        out[:, : q.shape[1], :, r0 : r0 + q.shape[3]] = q
+        r0 += q.shape[3]
+    return out
+
+
+def _cluster_rows(
+    pts: Tensor,
+    label: Tensor,
+    num_bins: int,
+    *,
+    radius: float,
+    min_pts: int,
+    label_weight: float,
+    label_scale: float,
+    max_clusters: int | None,
+    drop_noise: bool,
+) -> Tensor:
+    """:func:`cluster_modes` on validated inputs of the compute dtype (one row chunk)."""
+    b_, n, _, h, w = pts.shape
+    dt = pts.dtype
     dev = pts.device
-    pts = pts.to(dt)
-    label = disp.to(dt)
     label_ok = torch.isfinite(label) & (label >= 0) & (label < num_bins)
     p = n + 1  # member points, then the label point
 
@@ -136,11 +177,11 @@ def cluster_modes(
     core = valid & (count >= min_pts)
 
     # Clusters start at a core whose previous core lies more than radius below it.
-    prev_core = cummax_(torch.where(core, s, -inf), 1)
+    prev_core = running_max(torch.where(core, s, -inf), 1)
     prev_core = torch.cat([torch.full_like(s[:, :1], -inf), prev_core[:, :-1]], 1)
     start = core & (s - prev_core > radius)
 
-    next_core = rev_cummin_(torch.where(core, s, inf), 1)
+    next_core = running_min_reversed(torch.where(core, s, inf), 1)
     near_left = valid & ~core & (s - prev_core <= radius)
     near_right = valid & ~core & (next_core - s <= radius)
     border = near_left | near_right
@@ -153,7 +194,7 @@ def cluster_modes(
         # comes first, as scikit-learn's expansion order does.
         pos = torch.arange(p, device=dev).view(1, p, 1, 1)
         code = torch.where(core, pos * 2 + start.to(torch.int64), torch.full_like(perm, 2 * p + 1))
-        next_code = rev_cummin_(code, 1)
+        next_code = running_min_reversed(code, 1)
         right_id = ids + torch.remainder(next_code, 2)
         seeds = torch.full((b_, p + 1, h, w), p, dtype=torch.int64, device=dev)
         core_ids = torch.where(core, ids, torch.full_like(ids, p))

@@ -52,7 +52,7 @@ import torch
 from torch import Tensor
 
 from ._checks import check_number, check_optional_int, check_volume
-from ._scan import cummax_, index_dtype, pack_order_key, rev_cummin_, unpack_order_index
+from ._scan import index_dtype, pack_order_key, running_max, running_min_reversed, unpack_order_index
 
 __all__ = ["count_modes", "find_modes"]
 
@@ -117,10 +117,10 @@ def _chunk_modes(x: Tensor, eps: float, sigma: float, k: int | None) -> Tensor:
     bins = torch.arange(d, device=x.device, dtype=itype).view(1, d, 1, 1)
     left = bins.expand(b, d, h, w).clone()
     left[:, 1:].masked_fill_(asc, 0)
-    cummax_(left, 1)
+    left = running_max(left, 1)
     right = bins.expand(b, d, h, w).clone()
     right[:, :-1].masked_fill_(desc, d - 1)
-    rev_cummin_(right, 1)
+    right = running_min_reversed(right, 1)
     del asc, desc
 
     idx, valid = _order_peaks(x, peak, k)
@@ -140,12 +140,16 @@ def _chunk_modes(x: Tensor, eps: float, sigma: float, k: int | None) -> Tensor:
     hi = hi - lost_hi.to(torch.int64)
 
     # Interval sums from prefix sums S[i] = sum_{d < i}.
-    xd = x.to(torch.float64)
-    zero = xd.new_zeros(b, 1, h, w)
-    s0 = torch.cat([zero, xd.cumsum(1)], 1)
-    dd = torch.arange(d, device=x.device, dtype=torch.float64).view(1, d, 1, 1)
-    s1 = torch.cat([zero, (xd * dd).cumsum(1)], 1)
-    del xd
+    # (Products d * p in float32 or wider: relative error 6e-8, no cancellation; the running
+    # sums, where cancellation happens, in float64.)
+    s0 = x.new_empty((b, d + 1, h, w), dtype=torch.float64)
+    s1 = torch.empty_like(s0)
+    s0[:, :1] = 0
+    s1[:, :1] = 0
+    torch.cumsum(x, 1, dtype=torch.float64, out=s0[:, 1:])
+    xw = x if x.dtype in (torch.float32, torch.float64) else x.float()
+    torch.cumsum(xw * torch.arange(d, device=x.device, dtype=xw.dtype).view(1, d, 1, 1), 1, dtype=torch.float64, out=s1[:, 1:])
+    del xw
     w0 = s0.gather(1, hi + 1) - s0.gather(1, lo)
     w1 = s1.gather(1, hi + 1) - s1.gather(1, lo)
     # Prefix sums lose mass below ~1e-16 of the pixel's total; such a mode (possible only with

@@ -154,3 +154,13 @@ class TestErrors:
             cluster_modes(m, d, 8, min_pts=0)
         with pytest.raises(ValueError, match="label_scale: expected a value > 0.0, got 0"):
             cluster_modes(m, d, 8, label_scale=0)
+
+
+def test_row_chunking_does_not_change_results(monkeypatch: pytest.MonkeyPatch) -> None:
+    import midas_loss.clustering as clustering_mod
+
+    m = torch.from_numpy(random_modes(2, 10, 7, 5, 48))
+    disp = torch.from_numpy(RNG.uniform(0, 48, (2, 7, 5)))
+    whole = cluster_modes(m, disp, 48)
+    monkeypatch.setattr(clustering_mod, "CHUNK_POINTS", 1)  # one row per chunk
+    torch.testing.assert_close(cluster_modes(m, disp, 48), whole)

@@ -1,0 +1,39 @@
+"""pytest-benchmark: find_modes and cluster_modes against one read pass of the volume.
+
+    python -m pytest benchmarks/bench_target.py --benchmark-only --benchmark-group-by=param:size
+"""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from _volumes import ensemble, noisy_volume
+
+from midas_loss import cluster_modes, find_modes
+
+SIZES = {"128x256": (128, 256), "256x512": (256, 512)}
+
+
+@pytest.fixture(scope="module", params=sorted(SIZES))
+def size(request):
+    return request.param
+
+
+@pytest.fixture(scope="module")
+def volume(size):
+    return noisy_volume(1, 192, *SIZES[size])
+
+
+def test_read_pass(benchmark, volume, size):
+    benchmark(lambda: volume.sum(1))
+
+
+@pytest.mark.parametrize("max_modes", [8, None])
+def test_find_modes(benchmark, volume, size, max_modes):
+    benchmark(lambda: find_modes(volume, max_modes=max_modes, check_values=False))
+
+
+def test_cluster_9_members(benchmark, size):
+    members, disp = ensemble(9, 1, 192, *SIZES[size])
+    modes = torch.cat([find_modes(m, max_modes=8) for m in members], 1)
+    benchmark(lambda: cluster_modes(modes, disp, 192))

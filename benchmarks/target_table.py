@@ -1,0 +1,94 @@
+"""Time and peak memory of find_modes and cluster_modes; prints a table.
+
+    python benchmarks/target_table.py [--sizes 128x256 256x512 540x960] [--threads 2]
+
+Each measurement runs in a fresh subprocess so that the peak-RSS growth (ru_maxrss after the
+call minus before it, the input already allocated) is that call's own extra memory. Times are
+the best of ``--repeat`` runs. ``read pass`` is ``prob.sum(1)`` on the same volume in the same
+process: ratios to it are comparable across machines.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+
+
+def _child(kind: str, h: int, w: int, d: int, members: int, max_modes: int | None, repeat: int) -> dict:
+    import resource
+
+    import torch
+
+    sys.path.insert(0, HERE)
+    from _volumes import ensemble, noisy_volume
+
+    from midas_loss import cluster_modes, find_modes
+
+    def best(fn) -> float:
+        times = []
+        for _ in range(repeat):
+            t0 = time.perf_counter()
+            fn()
+            times.append(time.perf_counter() - t0)
+        return min(times)
+
+    if kind == "find_modes":
+        prob = noisy_volume(1, d, h, w)
+        input_bytes = prob.numel() * prob.element_size()
+        read = best(lambda: prob.sum(1))
+        before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+        out = find_modes(prob, max_modes=max_modes, check_values=False)
+        t = best(lambda: find_modes(prob, max_modes=max_modes, check_values=False))
+        after = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+        return {"time": t, "read": read, "extra_mb": (after - before) / 1024, "input_mb": input_bytes / 2**20, "K": out.shape[1]}
+    probs, disp = ensemble(members, 1, d, h, w)
+    modes = torch.cat([find_modes(p, max_modes=max_modes, check_values=False) for p in probs], 1)
+    del probs
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    out = cluster_modes(modes, disp, d)
+    t = best(lambda: cluster_modes(modes, disp, d))
+    after = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return {"time": t, "extra_mb": (after - before) / 1024, "input_mb": modes.numel() * 4 / 2**20, "K": out.shape[1], "N": modes.shape[1]}
+
+
+def run(kind: str, h: int, w: int, args, max_modes: int | None) -> dict:
+    cmd = [sys.executable, __file__, "--child", json.dumps([kind, h, w, args.bins, args.members, max_modes, args.repeat])]
+    env = dict(os.environ, OMP_NUM_THREADS=str(args.threads))
+    out = subprocess.run(cmd, capture_output=True, text=True, env=env, check=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--sizes", nargs="+", default=["128x256", "256x512", "540x960"])
+    ap.add_argument("--bins", type=int, default=192)
+    ap.add_argument("--members", type=int, default=9)
+    ap.add_argument("--max-modes", type=int, default=8)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--child", help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.child:
+        print(json.dumps(_child(*json.loads(args.child))))
+        return
+    print(f"D={args.bins}, threads={args.threads}, members={args.members}, best of {args.repeat}")
+    print(f"{'size':>9} | {'read pass':>9} | {'find_modes K=' + str(args.max_modes):>16} | {'x read':>6} | "
+          f"{'extra mem / input':>17} | {'find_modes all':>14} | {'K all':>5} | {'cluster ' + str(args.members) + ' members':>18} | {'cluster extra':>13}")
+    for size in args.sizes:
+        h, w = map(int, size.split("x"))
+        fm = run("find_modes", h, w, args, args.max_modes)
+        full = run("find_modes", h, w, args, None)
+        cl = run("cluster", h, w, args, args.max_modes)
+        print(f"{size:>9} | {fm['read'] * 1e3:7.1f}ms | {fm['time'] * 1e3:14.1f}ms | {fm['time'] / fm['read']:6.1f} | "
+              f"{fm['extra_mb']:7.1f}/{fm['input_mb']:6.1f}MB | {full['time'] * 1e3:12.1f}ms | {full['K']:5d} | "
+              f"{cl['time'] * 1e3:16.1f}ms | {cl['extra_mb']:10.1f}MB")
+
+
+if __name__ == "__main__":
+    main()
