@@ -106,6 +106,10 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--workers", type=int, default=2, help="image reading worker processes")
     r.add_argument("--compress-level", type=int, default=6, help="DEFLATE level 0-9")
     r.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+    from .evaluate import add_evaluate_parser
+
+    add_evaluate_parser(sub)
     return parser
 
 
@@ -148,4 +152,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"midas-loss generate: error: {e}", file=sys.stderr)
             return 2
         return 1 if summary.failed else 0
+    if args.command == "evaluate":
+        from .evaluate import run_evaluate
+
+        return run_evaluate(args)
     return 2  # pragma: no cover - argparse requires a command
