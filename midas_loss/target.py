@@ -81,7 +81,7 @@ def midas_target(
     if preset == "official":
         from ._official import official_cluster_modes, official_find_modes
 
-        modes = [official_find_modes(m, eps=eps) for m in members]
+        modes = [official_find_modes(m, eps=eps, check_values=False) for m in members]
         return official_cluster_modes(
             torch.cat(modes, 1),
             disp,
@@ -89,6 +89,7 @@ def midas_target(
             min_pts=min_pts,
             label_weight=label_weight,
             label_scale=label_scale,
+            check_values=False,
         )
     modes = [find_modes(m, eps=eps, sigma=sigma, max_modes=max_modes, check_values=False) for m in members]
     return cluster_modes(

@@ -105,3 +105,14 @@ class TestErrors:
         a = -torch.rand(1, 8, 2, 2)
         with pytest.raises(ValueError, match=r"member_probs\[0\]: expected non-negative"):
             midas_target([a], torch.zeros(1, 2, 2))
+
+
+def test_official_preset_runs_the_release_rules() -> None:
+    from midas_loss._official import official_cluster_modes, official_find_modes
+
+    members = ensemble(3, 1, 48, 3, 4)
+    disp = torch.from_numpy(RNG.uniform(1, 47, (1, 3, 4)))
+    out = MidasTarget(preset="official")(members, disp)
+    modes = torch.cat([official_find_modes(m) for m in members], 1)
+    torch.testing.assert_close(out, official_cluster_modes(modes, disp))
+    assert out.shape[1] == 5  # the release's five slots
