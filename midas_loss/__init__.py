@@ -9,22 +9,38 @@ from .clustering import cluster_modes
 from .estimators import DME, ArgmaxDisparity, SoftArgmin, argmax_disparity, dme, soft_argmin
 from .generate import GenerationSummary, generate_targets
 from .io import StereoTargetDataset, load_target, paired_random_crop, save_target, scale_target
+from .losses import (
+    GWCNET_WEIGHTS,
+    PCWNET_WEIGHTS,
+    PSMNET_WEIGHTS,
+    LaplacianCE,
+    MixtureLaplacianCE,
+    laplacian_ce,
+    mixture_laplacian_ce,
+)
 from .metrics import D1, EPE, BadPixelRate, StereoMetrics, bad_pixel_rate, d1, epe
+from .mixture import RenderMixture, laplacian_log_normalizer, render_mixture
 from .modes import count_modes, find_modes
 from .presets import PRESETS, Preset, official_label_correction
 from .target import DEFAULT_MAX_MODES, MidasTarget, midas_target
 
 __all__ = [
-    "ArgmaxDisparity",
-    "BadPixelRate",
     "D1",
     "DEFAULT_MAX_MODES",
     "DME",
     "EPE",
-    "GenerationSummary",
-    "MidasTarget",
+    "GWCNET_WEIGHTS",
+    "PCWNET_WEIGHTS",
     "PRESETS",
+    "PSMNET_WEIGHTS",
+    "ArgmaxDisparity",
+    "BadPixelRate",
+    "GenerationSummary",
+    "LaplacianCE",
+    "MidasTarget",
+    "MixtureLaplacianCE",
     "Preset",
+    "RenderMixture",
     "SoftArgmin",
     "StereoMetrics",
     "StereoTargetDataset",
@@ -38,10 +54,14 @@ __all__ = [
     "epe",
     "find_modes",
     "generate_targets",
+    "laplacian_ce",
+    "laplacian_log_normalizer",
     "load_target",
     "midas_target",
+    "mixture_laplacian_ce",
     "official_label_correction",
     "paired_random_crop",
+    "render_mixture",
     "save_target",
     "scale_target",
     "soft_argmin",

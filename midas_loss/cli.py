@@ -75,6 +75,11 @@ def build_parser() -> argparse.ArgumentParser:
         default=argparse.SUPPRESS,
         help="slots K of the target (int or 'none')",
     )
+    t.add_argument(
+        "--keep-noise",
+        action="store_true",
+        help="keep DBSCAN noise points as clusters of their own (the ablation without filtering)",
+    )
     r = g.add_argument_group("run")
     r.add_argument(
         "--pad-to",
@@ -110,6 +115,16 @@ def build_parser() -> argparse.ArgumentParser:
     from .evaluate import add_evaluate_parser
 
     add_evaluate_parser(sub)
+
+    from .toy.pipeline import add_arguments as add_demo_arguments
+
+    add_demo_arguments(
+        sub.add_parser(
+            "demo",
+            help="the CPU mini-reproduction (ensemble, targets, students, Motorcycle)",
+            description="MIDAS at toy scale on a CPU; see docs/mini_pipeline.md.",
+        )
+    )
     return parser
 
 
@@ -119,6 +134,8 @@ def _target_kwargs(args: argparse.Namespace) -> dict[str, Any]:
     for n in ("max_modes", "max_clusters"):
         if hasattr(args, n):
             kw[n] = getattr(args, n)
+    if getattr(args, "keep_noise", False):
+        kw["drop_noise"] = False
     return kw
 
 
@@ -156,4 +173,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         from .evaluate import run_evaluate
 
         return run_evaluate(args)
+    if args.command == "demo":
+        from .toy.pipeline import run_from_args
+
+        return run_from_args(args)
     return 2  # pragma: no cover - argparse requires a command

@@ -15,9 +15,14 @@ from .presets import PRESETS, Preset
 
 __all__ = ["DEFAULT_MAX_MODES", "MidasTarget", "midas_target"]
 
-#: Default cap on the modes kept per member and pixel (paper preset). Chosen by measurement:
-#: see ``benchmarks/max_modes_study.py`` and the README section "Choosing max_modes".
-DEFAULT_MAX_MODES = 8
+#: Default cap on the modes kept per member and pixel: none (the paper's Algorithm 1 runs until
+#: the remaining peak is <= eps). Chosen by measurement: no cap up to 16 keeps the rendered
+#: target within 1e-3 (mean L1) of the uncapped one, neither on synthetic noisy volumes
+#: (``benchmarks/max_modes_study.py``) nor on trained toy ensembles
+#: (``benchmarks/max_modes_toy.py``: mean L1 0.45 at a cap of 8, 0.16 at 16), because every
+#: extra one-bin tail mode that joins a cluster changes the cluster's mean w and b. A cap is
+#: therefore a change of method, not an approximation; pass ``max_modes=K`` deliberately.
+DEFAULT_MAX_MODES: int | None = None
 
 
 def midas_target(

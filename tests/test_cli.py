@@ -151,3 +151,12 @@ def test_python_dash_m_entry_point(tmp_path: Path) -> None:
     from midas_loss.io import read_target_shape
 
     assert read_target_shape(files[0]) == (4, 3, 20, 27)  # padded to max_clusters slots
+
+
+def test_keep_noise_flag_maps_to_drop_noise_false() -> None:
+    from midas_loss.cli import _target_kwargs, build_parser
+
+    base = ["generate", "--list", "l.txt", "--out", "o", "--ensemble", "e.py:f"]
+    assert "drop_noise" not in _target_kwargs(build_parser().parse_args(base))
+    kw = _target_kwargs(build_parser().parse_args([*base, "--keep-noise", "--max-modes", "none"]))
+    assert kw["drop_noise"] is False and kw["max_modes"] is None

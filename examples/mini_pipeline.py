@@ -1,0 +1,19 @@
+"""The MIDAS mini-reproduction on a CPU: ensemble -> `midas-loss generate` -> students -> Motorcycle.
+
+    python examples/mini_pipeline.py            # default configuration (<= 30 min on 2 cores)
+    python examples/mini_pipeline.py --quick    # <= 2 min
+    python examples/mini_pipeline.py --help     # seeds, steps, workers, ...
+
+The same as ``midas-loss demo``; the code is :mod:`midas_loss.toy.pipeline`. Needs the
+``demo`` extra (scikit-image for the textures and the Motorcycle pair, Pillow, tqdm,
+matplotlib for the figures).
+"""
+
+from __future__ import annotations
+
+import sys
+
+from midas_loss.toy.pipeline import main
+
+if __name__ == "__main__":  # required: the workers are spawned processes
+    sys.exit(main())

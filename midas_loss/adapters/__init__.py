@@ -1,0 +1,47 @@
+"""Adapters for the upstream PSMNet, GwcNet and PCWNet training loops.
+
+* :mod:`~midas_loss.adapters.capture`: record the probability volumes of a network's heads by
+  rebinding its regression in the model's module namespace (no model file is edited).
+* :mod:`~midas_loss.adapters.heads`: head layouts (pairing, weights) and the loss that replaces
+  the smooth-L1 with :class:`~midas_loss.MixtureLaplacianCE` / :class:`~midas_loss.LaplacianCE`.
+* :mod:`~midas_loss.adapters.psmnet`, :mod:`~midas_loss.adapters.gwcnet`,
+  :mod:`~midas_loss.adapters.pcwnet`: per-repository glue (``setup`` for patched training
+  scripts, ``member`` for ``midas-loss generate --ensemble``, opt-in ``cpu_compat``).
+* ``python -m midas_loss.adapters apply|revert {psmnet,gwcnet,pcwnet} PATH``: the patches under
+  the repository's top-level ``adapters/`` folder (see ``adapters/README.md``).
+
+The library never imports this package.
+"""
+
+from __future__ import annotations
+
+from ._common import collate, load_crop, target_file
+from .capture import VolumeCapture, capture_volumes
+from .heads import (
+    GWCNET_LAYOUT,
+    LAYOUTS,
+    PCWNET_LAYOUT,
+    PSMNET_LAYOUT,
+    AdapterLoss,
+    HeadLayout,
+    adapter_loss,
+    check_pairing,
+    pair_volumes,
+)
+
+__all__ = [
+    "GWCNET_LAYOUT",
+    "LAYOUTS",
+    "PCWNET_LAYOUT",
+    "PSMNET_LAYOUT",
+    "AdapterLoss",
+    "HeadLayout",
+    "VolumeCapture",
+    "adapter_loss",
+    "capture_volumes",
+    "check_pairing",
+    "collate",
+    "load_crop",
+    "pair_volumes",
+    "target_file",
+]

@@ -1,0 +1,10 @@
+"""``python -m midas_loss.adapters apply|revert|status {psmnet,gwcnet,pcwnet} PATH``."""
+
+from __future__ import annotations
+
+import sys
+
+from ._patching import main
+
+if __name__ == "__main__":
+    sys.exit(main())

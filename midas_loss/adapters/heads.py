@@ -1,0 +1,367 @@
+"""Supervised heads of the upstream networks and the loss that replaces their smooth-L1.
+
+A :class:`HeadLayout` says, for one upstream network in training mode, which outputs it
+returns (in order), in which order it calls its disparity regression (the order the
+:class:`~midas_loss.adapters.capture.VolumeCapture` records the volumes in), the upstream
+deep-supervision weight of each output, and which outputs have no volume (PCWNet's residual
+refinement ``disp_finetune``, which keeps its smooth-L1 term).
+
+:func:`adapter_loss` / :class:`AdapterLoss` combine the captured volumes, put in the order of
+the returned outputs, with :func:`~midas_loss.losses.mixture_laplacian_ce` (``"midas"``) or
+:func:`~midas_loss.losses.laplacian_ce` (``"laplacian"``) and add the smooth-L1 terms of the
+volume-less outputs.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+from typing import Literal
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from .._checks import check_choice, check_number, check_tensor
+from ..estimators import soft_argmin
+from ..losses import laplacian_ce, mixture_laplacian_ce
+
+__all__ = [
+    "GWCNET_LAYOUT",
+    "LAYOUTS",
+    "LOSSES",
+    "PCWNET_LAYOUT",
+    "PSMNET_LAYOUT",
+    "AdapterLoss",
+    "HeadLayout",
+    "adapter_loss",
+    "check_pairing",
+    "pair_volumes",
+]
+
+AdapterLossName = Literal["midas", "laplacian"]
+LOSSES: tuple[str, ...] = ("midas", "laplacian")
+
+
+@dataclasses.dataclass(frozen=True)
+class HeadLayout:
+    """The supervised outputs of an upstream network in training mode.
+
+    Attributes:
+        name: Repository name.
+        returned: Names of the outputs the training forward returns, in order.
+        regressed: Names of the outputs with a volume, in the order the forward regresses them.
+        weights: Upstream smooth-L1 weight of each returned output (same order as ``returned``).
+        residual: Returned outputs without a volume (kept on smooth-L1).
+        mask: Upstream training mask: ``"below"`` (``disp < maxdisp``) or ``"open"``
+            (``0 < disp < maxdisp``).
+    """
+
+    name: str
+    returned: tuple[str, ...]
+    regressed: tuple[str, ...]
+    weights: tuple[float, ...]
+    residual: tuple[str, ...] = ()
+    mask: Literal["below", "open"] = "open"
+
+    def __post_init__(self) -> None:
+        if len(self.weights) != len(self.returned):
+            raise ValueError(
+                f"weights: expected {len(self.returned)} entries (one per returned output), "
+                f"got {len(self.weights)}"
+            )
+        with_volume = [n for n in self.returned if n not in self.residual]
+        if sorted(with_volume) != sorted(self.regressed):
+            raise ValueError(
+                f"regressed: expected the returned outputs with a volume {with_volume}, "
+                f"got {list(self.regressed)}"
+            )
+
+    @property
+    def volume_outputs(self) -> tuple[str, ...]:
+        """Returned outputs that have a volume, in returned order."""
+        return tuple(n for n in self.returned if n not in self.residual)
+
+    @property
+    def volume_weights(self) -> tuple[float, ...]:
+        """Upstream weights of :attr:`volume_outputs`."""
+        w = dict(zip(self.returned, self.weights, strict=True))
+        return tuple(w[n] for n in self.volume_outputs)
+
+    @property
+    def residual_weights(self) -> tuple[float, ...]:
+        """Upstream weights of :attr:`residual`."""
+        w = dict(zip(self.returned, self.weights, strict=True))
+        return tuple(w[n] for n in self.residual)
+
+    @property
+    def order(self) -> tuple[int, ...]:
+        """Index into the recorded volumes of each entry of :attr:`volume_outputs`."""
+        return tuple(self.regressed.index(n) for n in self.volume_outputs)
+
+    def upstream_mask(self, disp: Tensor, maxdisp: int) -> Tensor:
+        """The upstream training mask of ``disp`` (``disp < maxdisp``, or also ``disp > 0``)."""
+        if self.mask == "below":
+            return disp < maxdisp
+        return (disp < maxdisp) & (disp > 0)
+
+
+#: PSMNet (stacked hourglass): pred1, pred2, pred3; weights 0.5 / 0.7 / 1.0; mask disp < maxdisp.
+PSMNET_LAYOUT = HeadLayout(
+    "psmnet",
+    ("pred1", "pred2", "pred3"),
+    ("pred1", "pred2", "pred3"),
+    (0.5, 0.7, 1.0),
+    mask="below",
+)
+#: GwcNet: pred0..pred3; weights 0.5 / 0.5 / 0.7 / 1.0; mask 0 < disp < maxdisp.
+GWCNET_LAYOUT = HeadLayout(
+    "gwcnet",
+    ("pred0", "pred1", "pred2", "pred3"),
+    ("pred0", "pred1", "pred2", "pred3"),
+    (0.5, 0.5, 0.7, 1.0),
+)
+#: PCWNet: regresses pred0, pred1, pred2, pred3, combine but returns
+#: [pred0, combine, pred1, pred2, pred3, disp_finetune] with weights 0.5/0.5/0.5/0.7/1.0/1.3;
+#: disp_finetune is a residual refinement without a volume.
+PCWNET_LAYOUT = HeadLayout(
+    "pcwnet",
+    ("pred0", "combine", "pred1", "pred2", "pred3", "disp_finetune"),
+    ("pred0", "pred1", "pred2", "pred3", "combine"),
+    (0.5, 0.5, 0.5, 0.7, 1.0, 1.3),
+    residual=("disp_finetune",),
+)
+LAYOUTS: dict[str, HeadLayout] = {
+    "psmnet": PSMNET_LAYOUT,
+    "gwcnet": GWCNET_LAYOUT,
+    "pcwnet": PCWNET_LAYOUT,
+}
+
+
+def pair_volumes(layout: HeadLayout, recorded: Sequence[Tensor]) -> list[Tensor]:
+    """Put the recorded volumes (regression call order) in the order of the returned outputs.
+
+    Args:
+        layout: The network's layout.
+        recorded: One volume per regression call, as :meth:`VolumeCapture.volumes` gives them.
+
+    Returns:
+        The volumes of :attr:`HeadLayout.volume_outputs`, in that order.
+
+    Shape:
+        - recorded, output: (B, D, H, W) each
+    """
+    if len(recorded) != len(layout.regressed):
+        raise ValueError(
+            f"recorded: expected {len(layout.regressed)} volumes for {layout.name} "
+            f"({', '.join(layout.regressed)}), got {len(recorded)}"
+        )
+    return [recorded[i] for i in layout.order]
+
+
+def _outputs(layout: HeadLayout, outputs: Sequence[Tensor]) -> list[Tensor]:
+    if isinstance(outputs, Tensor) or not isinstance(outputs, Sequence):
+        raise TypeError(
+            f"outputs: expected the sequence of {len(layout.returned)} disparities the "
+            f"{layout.name} forward returns, got {type(outputs).__name__}"
+        )
+    if len(outputs) != len(layout.returned):
+        raise ValueError(
+            f"outputs: expected {len(layout.returned)} outputs ({', '.join(layout.returned)}), "
+            f"got {len(outputs)}"
+        )
+    return [check_tensor(f"outputs[{i}]", o) for i, o in enumerate(outputs)]
+
+
+def check_pairing(
+    layout: HeadLayout, volumes: Sequence[Tensor], outputs: Sequence[Tensor], *, atol: float = 1e-3
+) -> None:
+    """Check that each paired volume regresses to its returned disparity (one host sync).
+
+    Args:
+        layout: The network's layout.
+        volumes: Volumes in returned order (:func:`pair_volumes`).
+        outputs: The returned disparities.
+        atol: Tolerance in disparity bins, relative to D.
+
+    Raises:
+        ValueError: A volume whose soft-argmin differs from its output, naming both.
+    """
+    outs = _outputs(layout, outputs)
+    by_name = dict(zip(layout.returned, outs, strict=True))
+    for name, vol in zip(layout.volume_outputs, volumes, strict=True):
+        est = soft_argmin(vol.detach(), check_values=False, dtype=torch.float32)
+        out = by_name[name].detach().float().reshape(est.shape)
+        err = float((est - out).abs().max()) if est.numel() else 0.0
+        if err > atol * vol.shape[1]:
+            raise ValueError(
+                f"volumes: the volume paired with {layout.name} output {name!r} regresses to a "
+                f"disparity that differs from it by up to {err:.4g} bins; the head order is wrong"
+            )
+
+
+def adapter_loss(
+    layout: HeadLayout,
+    volumes: Sequence[Tensor],
+    outputs: Sequence[Tensor],
+    disp: Tensor,
+    mask: Tensor | None = None,
+    target: Tensor | None = None,
+    *,
+    loss: AdapterLossName = "midas",
+    from_logits: bool = False,
+    preset: str = "paper",
+    scale: float = 0.8,
+    residual: bool = True,
+) -> Tensor:
+    """The distribution loss of an upstream network's training step.
+
+    ``sum_h w_h CE(volume_h, target) + sum_r w_r smooth_l1(output_r[mask], disp[mask])`` with
+    the upstream weights ``w`` (:attr:`HeadLayout.weights`), the CE of
+    :func:`~midas_loss.losses.mixture_laplacian_ce` (``loss="midas"``, ``target`` the mode
+    parameters) or :func:`~midas_loss.losses.laplacian_ce` (``loss="laplacian"``, uni-modal
+    around ``disp`` with scale ``scale``), averaged over the valid pixels (``mask`` and the
+    loss's own rule ``0 < disp < D``), and the residual outputs (PCWNet's ``disp_finetune``) on
+    the upstream smooth-L1 (the mean over ``mask``; 0 instead of upstream's NaN for an empty
+    mask) unless ``residual=False``. No host synchronisation.
+
+    Args:
+        layout: The network's layout.
+        volumes: Probabilities (or logits with ``from_logits``) in regression call order, as
+            recorded (:meth:`VolumeCapture.volumes` / :meth:`~VolumeCapture.logits`).
+        outputs: The returned disparities (used for the residual terms).
+        disp: Ground-truth disparity.
+        mask: Upstream training mask (None: :meth:`HeadLayout.upstream_mask` with D).
+        target: Mode parameters, required by ``loss="midas"``.
+        loss: ``"midas"`` or ``"laplacian"``.
+        from_logits: ``volumes`` are logits.
+        preset: Valid-pixel rule of the MIDAS loss (``"paper"`` / ``"official"``).
+        scale: Laplace scale of ``loss="laplacian"``.
+        residual: Keep the smooth-L1 terms of the volume-less outputs.
+
+    Returns:
+        A scalar loss (float32, float64 for float64 input).
+
+    Shape:
+        - volumes: (B, D, H, W) each
+        - outputs: (B, H, W) or (B, 1, H, W) each
+        - disp, mask: (B, H, W)
+        - target: (B, K, 3, H, W)
+    """
+    check_choice("loss", loss, LOSSES)
+    check_number("scale", scale, minimum=0.0, strict_min=True)
+    outs = _outputs(layout, outputs)
+    vols = pair_volumes(layout, volumes)
+    d = vols[0].shape[1]
+    disp = check_tensor("disp", disp)
+    if disp.dim() == 4 and disp.shape[1] == 1:
+        disp = disp[:, 0]
+    if mask is None:
+        mask = layout.upstream_mask(disp, d)
+    mask = check_tensor("mask", mask)
+    if mask.dtype != torch.bool:
+        mask = mask.bool()
+    if loss == "midas":
+        if target is None:
+            raise ValueError(
+                "target: loss='midas' needs the cached mode parameters (B, K, 3, H, W), got None"
+            )
+        total = mixture_laplacian_ce(
+            vols,
+            target,
+            disp,
+            mask,
+            weights=layout.volume_weights,
+            from_logits=from_logits,
+            preset=preset,
+        )
+    else:
+        total = laplacian_ce(
+            vols, disp, mask, scale=scale, weights=layout.volume_weights, from_logits=from_logits
+        )
+    if residual and layout.residual:
+        by_name = dict(zip(layout.returned, outs, strict=True))
+        for name, w in zip(layout.residual, layout.residual_weights, strict=True):
+            est = by_name[name].reshape(disp.shape).to(total.dtype)
+            gt = torch.where(mask, disp.to(total.dtype), est.detach())  # finite off the mask
+            per_pixel = F.smooth_l1_loss(est, gt, reduction="none")
+            term = torch.where(mask, per_pixel, torch.zeros_like(per_pixel)).sum()
+            total = total + w * term / mask.sum().clamp_min(1).to(total.dtype)
+    return total
+
+
+class AdapterLoss(nn.Module):
+    """Module form of :func:`adapter_loss`, reading the volumes from a capture.
+
+    Args:
+        layout: The network's layout (:data:`PSMNET_LAYOUT`, ...).
+        capture: The :class:`~midas_loss.adapters.capture.VolumeCapture` of the model.
+        loss: ``"midas"`` or ``"laplacian"``.
+        from_logits: Use the captured logits (the capture needs ``logits=True``).
+        preset: ``"paper"`` or ``"official"`` (MIDAS loss).
+        scale: Laplace scale of ``"laplacian"``.
+        residual: Keep smooth-L1 on the volume-less outputs (PCWNet's ``disp_finetune``,
+            weight 1.3).
+        verify: Check the head pairing on every call (:func:`check_pairing`; one host sync).
+
+    Shape:
+        - outputs: sequence of (B, H, W)
+        - disp, mask: (B, H, W)
+        - target: (B, K, 3, H, W)
+        - output: scalar
+    """
+
+    def __init__(
+        self,
+        layout: HeadLayout,
+        capture: object,
+        *,
+        loss: AdapterLossName = "midas",
+        from_logits: bool = False,
+        preset: str = "paper",
+        scale: float = 0.8,
+        residual: bool = True,
+        verify: bool = False,
+    ) -> None:
+        super().__init__()
+        if not isinstance(layout, HeadLayout):
+            raise TypeError(f"layout: expected a HeadLayout, got {type(layout).__name__}")
+        self.layout = layout
+        self.capture = capture
+        self.loss = check_choice("loss", loss, LOSSES)
+        self.from_logits = bool(from_logits)
+        self.preset = preset
+        self.scale = float(check_number("scale", scale, minimum=0.0, strict_min=True))
+        self.residual = bool(residual)
+        self.verify = bool(verify)
+
+    def forward(
+        self,
+        outputs: Sequence[Tensor],
+        disp: Tensor,
+        mask: Tensor | None = None,
+        target: Tensor | None = None,
+    ) -> Tensor:
+        probs = self.capture.volumes()  # type: ignore[attr-defined]
+        if self.verify:
+            check_pairing(self.layout, pair_volumes(self.layout, probs), outputs)
+        vols = self.capture.logits() if self.from_logits else probs  # type: ignore[attr-defined]
+        return adapter_loss(
+            self.layout,
+            vols,
+            outputs,
+            disp,
+            mask,
+            target,
+            loss=self.loss,
+            from_logits=self.from_logits,
+            preset=self.preset,
+            scale=self.scale,
+            residual=self.residual,
+        )
+
+    def extra_repr(self) -> str:
+        return (
+            f"layout={self.layout.name}, loss={self.loss!r}, from_logits={self.from_logits}, "
+            f"preset={self.preset!r}, residual={self.residual}"
+        )

@@ -1,0 +1,292 @@
+"""Smoke tests that run every example with a tiny setting, and unit tests of the mini-pipeline."""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from midas_loss import midas_target
+from midas_loss.toy import pipeline as P
+
+REPO = Path(__file__).resolve().parents[1]
+EXAMPLES = REPO / "examples"
+
+
+def run_example(args: list[str], cwd: Path, timeout: float = 240) -> str:
+    env = dict(os.environ, OMP_NUM_THREADS="1", CUDA_VISIBLE_DEVICES="", MPLBACKEND="Agg")
+    env["PYTHONPATH"] = str(REPO) + os.pathsep + env.get("PYTHONPATH", "")
+    proc = subprocess.run(
+        [sys.executable, *args], cwd=cwd, env=env, capture_output=True, text=True, timeout=timeout
+    )
+    assert proc.returncode == 0, f"{args} failed:\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}"
+    return proc.stdout
+
+
+# ------------------------------------------------------------------------------ examples
+def test_quickstart_runs(tmp_path: Path) -> None:
+    out = run_example(
+        [str(EXAMPLES / "quickstart.py"), "--size", "8", "12", "--steps", "3"], tmp_path
+    )
+    assert "cluster 0 (label)" in out
+    assert "MixtureLaplacianCE" in out
+    line = next(s for s in out.splitlines() if s.startswith("DME at pixel"))
+    label = float(line.split("label ")[1].rstrip(")"))
+    assert math.isfinite(label) and 10 <= label <= 35  # the synthetic labels' range
+
+
+def test_plot_target_runs(tmp_path: Path) -> None:
+    pytest.importorskip("matplotlib")
+    pytest.importorskip("skimage")
+    pytest.importorskip("sklearn")
+    from PIL import Image
+
+    out = run_example(
+        [
+            str(EXAMPLES / "plot_target.py"),
+            "--train-steps",
+            "1",
+            "--width",
+            "8",
+            "--seeds",
+            "1",
+            "--batch",
+            "1",
+            "--crop",
+            "100",
+            "150",
+            "24",
+            "40",
+            "--out",
+            str(tmp_path / "plots"),
+        ],
+        tmp_path,
+    )
+    assert "non-label clusters agree with scikit-learn's DBSCAN: True" in out
+    for name in ("target_fig2.png", "target_fig3.png"):
+        with Image.open(tmp_path / "plots" / name) as im:
+            assert im.size[0] > 500 and im.size[1] > 200
+
+
+def test_mini_pipeline_smoke(tmp_path: Path) -> None:
+    pytest.importorskip("skimage")
+    pytest.importorskip("PIL")
+    out_dir = tmp_path / "demo"
+    out = run_example(
+        [
+            str(EXAMPLES / "mini_pipeline.py"),
+            "--smoke",
+            "--seeds",
+            "0",
+            "--out",
+            str(out_dir),
+            "--no-progress",
+        ],
+        tmp_path,
+    )
+    assert "estimated time" in out
+    r = json.loads((out_dir / "results.json").read_text())
+    assert [s["method"] for s in r["students"]] == list(P.METHODS)
+    assert [m["name"] for m in r["members"]] == ["gwc-s0", "concat-s0"]
+    assert set(r["seconds"]) >= {"data", "ensemble", "targets", "students", "total"}
+    rows = [*r["members"], *r["students"], *({"scores": v} for v in r["constants"].values())]
+    for row in rows:
+        for est in ("soft_argmin", "dme"):
+            s = row["scores"]["half"][est]
+            assert set(s) == {"epe", "bad_1", "bad_2", "bad_3"}
+            assert s["epe"] is not None and s["epe"] >= 0
+            assert 0 <= s["bad_3"] <= s["bad_2"] <= s["bad_1"] <= 100
+    # the training set and both target caches exist, one file per pair, with the settings used
+    lines = (out_dir / "data" / "train.txt").read_text().splitlines()
+    assert len(lines) == P.PRESETS["smoke"].train_pairs
+    from midas_loss.io import read_metadata
+
+    for cache, min_pts in (("cache_midas", 2), ("cache_no_filter", 1)):
+        files = sorted((out_dir / cache).rglob("*.npz"))
+        assert len(files) == len(lines)
+        meta = read_metadata(files[0])
+        assert meta is not None and meta["num_bins"] == P.PRESETS["smoke"].num_bins
+        assert json.dumps(min_pts) in json.dumps(meta["settings"])
+    table = (out_dir / "table.md").read_text()
+    for label in [*P.METHODS.values(), "constant (train median)", "member gwc-s0"]:
+        assert label in table
+    if r["figures"]:
+        assert all(Path(f).is_file() for f in r["figures"])
+    assert sorted(p.name for p in (out_dir / "checkpoints").glob("*.pt")) == sorted(
+        [f"member_{n}.pt" for n in ("gwc-s0", "concat-s0")]
+        + [f"student_{m}-s0.pt" for m in P.METHODS]
+    )
+
+
+def test_demo_subcommand() -> None:
+    from midas_loss.cli import build_parser
+
+    sub = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
+    if "demo" not in sub.choices:
+        pytest.skip("midas-loss has no 'demo' subcommand yet (cli.py is the lead's)")
+    args = build_parser().parse_args(["demo", "--quick", "--seeds", "3", "--out", "x"])
+    cfg = P.config_from_args(args)
+    assert cfg.seeds == (3,) and cfg.out == "x" and cfg.steps == P.PRESETS["quick"].steps
+
+
+# ------------------------------------------------------------------------------ pieces
+def _volumes(seed: int, m: int = 3, d: int = 40, h: int = 5, w: int = 6) -> list[torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    return [torch.softmax(3 * torch.randn(1, d, h, w, generator=g), 1) for _ in range(m)]
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_min_pts_one_is_no_filtering(seed: int) -> None:
+    """The pipeline makes the 'without filtering' targets with --min-pts 1; at min_pts = 2 this
+    is exactly drop_noise=False (noise = points without a neighbour, each kept alone)."""
+    vols = _volumes(seed)
+    disp = torch.rand(1, 5, 6, generator=torch.Generator().manual_seed(100 + seed)) * 39
+    a = midas_target(vols, disp, min_pts=2, drop_noise=False)
+    b = midas_target(vols, disp, min_pts=1)
+    filtered = midas_target(vols, disp)
+    assert a.shape == b.shape
+    torch.testing.assert_close(a, b)
+    assert (a[:, :, 0] > 0).sum() > (filtered[:, :, 0] > 0).sum()  # there was noise to keep
+
+
+def test_runner_spawns_workers_and_writes_shards(tmp_path: Path) -> None:
+    pytest.importorskip("PIL")
+    pytest.importorskip("skimage")
+    runner = P._Runner(2, 1)
+    try:
+        bar = P._Progress(3, "t", "pair", enabled=False)
+        cfg = {"height": 16, "width": 24, "disp_range": (1.0, 6.0)}
+        res = runner.map(
+            P._write_shard,
+            [(str(tmp_path), [0, 1], cfg, "a.txt"), (str(tmp_path), [2], cfg, "b.txt")],
+            bar,
+            count=lambda n: n,
+        )
+    finally:
+        runner.close()
+    assert res == [2, 1] and bar.n == 3
+    assert len((tmp_path / "a.txt").read_text().splitlines()) == 2
+    assert sorted(p.name for p in (tmp_path / "left").iterdir()) == [
+        "000000.png",
+        "000001.png",
+        "000002.png",
+    ]
+
+
+def _fake_results(values: dict[str, list[float]]) -> dict:
+    def score(v: float) -> dict:
+        s = {"epe": v, "bad_1": 3 * v, "bad_2": 2 * v, "bad_3": v}
+        return {"half": {"soft_argmin": s, "dme": {k: x / 2 for k, x in s.items()}}}
+
+    students = [
+        {"name": f"{m}-s{i}", "method": m, "seed": i, "scores": score(v)}
+        for m, vs in values.items()
+        for i, v in enumerate(vs)
+    ]
+    return {
+        "students": students,
+        "members": [{"name": "gwc-s0", "scores": score(9.0)}],
+        "constants": {
+            "constant (train median)": score(20.0)["half"] and {"half": score(20.0)["half"]}
+        },
+        "resolutions": {"half": 48},
+        "evaluation_sizes": {"half": [250, 370]},
+    }
+
+
+def test_format_tables_mean_and_half_range() -> None:
+    table = P.format_tables(_fake_results({"midas": [1.0, 2.0, 4.0], "smooth_l1": [3.0]}))
+    midas = next(s for s in table.splitlines() if s.startswith("| MIDAS (n=3)"))
+    cells = [c.strip() for c in midas.strip("|").split("|")][1:]
+    # soft-argmin EPE: mean 7/3, half-range (4 - 1) / 2; >1px = 3x; DME halves
+    assert cells[0] == f"{7 / 3:.2f} ± 1.50"
+    assert cells[1] == f"{7:.2f} ± 4.50"
+    assert cells[4] == f"{7 / 6:.2f} ± 0.75"
+    single = next(s for s in table.splitlines() if s.startswith("| smooth-L1"))
+    assert "±" not in single and "3.00" in single
+    assert "| member gwc-s0 (LaplacianCE) | 9.00 |" in table
+    assert "Motorcycle, half resolution (250x370, D = 48)" in table
+
+
+def test_scores_match_a_numpy_reference() -> None:
+    g = torch.Generator().manual_seed(0)
+    gt = torch.rand(7, 9, generator=g) * 30
+    gt[0, :3] = math.inf
+    gt[1, 1] = 50.0  # >= D: not evaluated
+    pred = gt.nan_to_num(posinf=0.0) + torch.randn(7, 9, generator=g) * 2
+    s = P._scores(pred, gt, 48)
+    p, t = pred.numpy().ravel(), gt.numpy().ravel()
+    ok = np.isfinite(t) & (t > 0) & (t < 48)
+    err = np.abs(p[ok] - t[ok])
+    assert s["epe"] == pytest.approx(err.mean(), rel=1e-5)
+    for k in (1, 2, 3):
+        assert s[f"bad_{k}"] == pytest.approx(100 * (err > k).mean(), rel=1e-5)
+
+
+def test_lr_schedule_warms_up_and_decays() -> None:
+    f = [P._lr_factor(s, 100) for s in range(100)]
+    assert f[0] == pytest.approx(0.2) and f[4] == pytest.approx(1.0)
+    assert all(a >= b for a, b in itertools.pairwise(f[4:])) and f[-1] >= 0.05
+
+
+def test_schedule_and_estimate() -> None:
+    assert P._schedule([3.0, 2.0, 2.0, 1.0], 2) == 4.0
+    assert P._schedule([5.0], 2) == 5.0
+    calib = {"step_gwc": 0.5, "step_concat": 0.5, "forward_gwc": 0.05, "forward_concat": 0.05}
+    one = P.estimate_seconds(P.PRESETS["default"], calib)
+    more = P.estimate_seconds(P.replace(P.PRESETS["default"], steps=1000), calib)
+    assert one["total"] == pytest.approx(sum(v for k, v in one.items() if k != "total"))
+    assert more["students"] > 1.9 * one["students"] - 60 and more["ensemble"] == one["ensemble"]
+
+
+@pytest.mark.parametrize(
+    ("kw", "match"),
+    [
+        ({"steps": 0}, "steps: expected"),
+        ({"disp_range": (2.0, 60.0)}, "disp_range: expected 0 <= low < high < num_bins=48"),
+        ({"methods": ("midas", "l2")}, "methods\\[1\\]"),
+        ({"seeds": (0, 0)}, "seeds: expected distinct"),
+        ({"member_archs": ("psm",)}, "member_archs\\[0\\]"),
+        ({"net_width": 12}, "net_width: expected a multiple of 8"),
+        ({"height": 8}, "height, width: expected at least 16"),
+    ],
+)
+def test_config_validation(kw: dict, match: str) -> None:
+    with pytest.raises((TypeError, ValueError), match=match):
+        P.DemoConfig(**kw)
+
+
+def test_config_from_args() -> None:
+    parser = P.add_arguments(argparse.ArgumentParser())
+    cfg = P.config_from_args(parser.parse_args(["--smoke", "--methods", "midas", "--no-figures"]))
+    assert cfg.methods == ("midas",) and not cfg.figures and cfg.workers == 1
+    cfg = P.config_from_args(parser.parse_args(["--steps", "7", "--seeds", "4", "5"]))
+    assert (
+        cfg.steps == 7
+        and cfg.seeds == (4, 5)
+        and cfg.member_steps == P.PRESETS["default"].member_steps
+    )
+    assert cfg.workers <= (os.cpu_count() or 1)
+    with pytest.raises(SystemExit):
+        parser.parse_args(["--quick", "--smoke"])
+
+
+def test_load_members_round_trip(tmp_path: Path) -> None:
+    net = P._net("concat", 8, 24, seed=3).eval()
+    path = tmp_path / "member_x.pt"
+    torch.save({"arch": "concat", "width": 8, "num_bins": 24, "state_dict": net.state_dict()}, path)
+    (m,) = P.load_members([path])
+    x = torch.rand(1, 3, 16, 24)
+    with torch.no_grad():
+        torch.testing.assert_close(m(x, x), net(x, x))
+        wide = P._load_net(str(path), 40)(x, x)  # the same weights with more bins
+    assert wide.shape == (1, 40, 16, 24)
