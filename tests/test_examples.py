@@ -150,9 +150,10 @@ def test_min_pts_one_is_no_filtering(seed: int) -> None:
     is exactly drop_noise=False (noise = points without a neighbour, each kept alone)."""
     vols = _volumes(seed)
     disp = torch.rand(1, 5, 6, generator=torch.Generator().manual_seed(100 + seed)) * 39
-    a = midas_target(vols, disp, min_pts=2, drop_noise=False)
-    b = midas_target(vols, disp, min_pts=1)
-    filtered = midas_target(vols, disp)
+    # A cap of 8 modes per member leaves isolated points (noise) in these volumes.
+    a = midas_target(vols, disp, min_pts=2, drop_noise=False, max_modes=8)
+    b = midas_target(vols, disp, min_pts=1, max_modes=8)
+    filtered = midas_target(vols, disp, max_modes=8)
     assert a.shape == b.shape
     torch.testing.assert_close(a, b)
     assert (a[:, :, 0] > 0).sum() > (filtered[:, :, 0] > 0).sum()  # there was noise to keep
