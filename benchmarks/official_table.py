@@ -1,7 +1,9 @@
 """Official preset (midas_loss._official) against the authors' release: time and peak memory.
 
 Inputs are ``benchmarks/_volumes.py`` noisy volumes (1, 192, H, W) (and a 9-member ensemble for
-the clustering). Each measurement runs in a fresh child process; columns:
+the clustering). ``paper_*`` rows are the paper preset (``find_modes`` uncapped and with
+``max_modes=8``, ``cluster_modes`` of their modes), ``ours_*`` the official preset; both are
+compared with the release's ``mode_split`` / ``mode_clustering``. Each measurement runs in a fresh child process; columns:
 
 * ``ms``: best wall-clock time of ``--repeat`` calls (``cpu ms``: process CPU time of that
   call, less sensitive to other load on a shared machine);
@@ -57,19 +59,26 @@ def _status_mb(field: str) -> float:
 def child(kind: str, h: int, w: int, repeat: int, release: str | None) -> dict:
     from _volumes import ensemble, noisy_volume
 
+    from midas_loss import cluster_modes, find_modes
     from midas_loss._official import official_cluster_modes, official_find_modes
 
     rel = release_functions(release)
-    if kind in ("sum", "ours_split", "release_split"):
+    if kind in ("sum", "ours_split", "release_split", "paper_split", "paper_split8"):
         vol = noisy_volume(1, 192, h, w)
         fn = {
             "sum": lambda: vol.sum(1),
+            "paper_split": lambda: find_modes(vol, check_values=False),
+            "paper_split8": lambda: find_modes(vol, max_modes=8, check_values=False),
             "ours_split": lambda: official_find_modes(vol, check_values=False),
             "release_split": lambda: rel["mode_split"](vol.clone()),
         }[kind]
     else:
         members, disp = ensemble(9, 1, 192, h, w)
-        if kind == "ours_cluster":
+        if kind in ("paper_cluster", "paper_cluster8"):
+            cap = 8 if kind == "paper_cluster8" else None
+            modes = torch.cat([find_modes(m, max_modes=cap, check_values=False) for m in members], 1)
+            fn = lambda: cluster_modes(modes, disp, 192)  # noqa: E731
+        elif kind == "ours_cluster":
             modes = torch.cat([official_find_modes(m, check_values=False) for m in members], 1)
             fn = lambda: official_cluster_modes(modes, disp, check_values=False)  # noqa: E731
         else:
@@ -102,7 +111,7 @@ def main() -> None:
         kind, h, w = args.child[0], int(args.child[1]), int(args.child[2])
         print(json.dumps(child(kind, h, w, args.repeat, args.release)))
         return
-    kinds = ["sum", "ours_split", "ours_cluster"]
+    kinds = ["sum", "paper_split", "paper_split8", "ours_split", "paper_cluster", "paper_cluster8", "ours_cluster"]
     if release_functions(args.release) is not None:
         kinds += ["release_split", "release_cluster"]
     print(
@@ -137,8 +146,9 @@ def main() -> None:
         for kind in kinds:
             r = res[kind]
             ratio = ""
-            if kind.startswith("ours") and "release_" + kind[5:] in res:
-                ratio = f"{res['release_' + kind[5:]]['ms'] / r['ms']:.1f}"
+            base = "release_" + kind.split("_")[1].rstrip("8")
+            if not kind.startswith(("release", "sum")) and base in res:
+                ratio = f"{res[base]['ms'] / r['ms']:.1f}"
             print(
                 f"{size:>9} {kind:>16} {r['ms']:9.1f} {r['cpu']:9.1f} {r['peak']:8.1f} {ratio:>9}"
             )

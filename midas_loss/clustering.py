@@ -22,9 +22,11 @@ Vectorized: sort the points' mu per pixel, count neighbourhoods with ``searchsor
 cluster starts among the cores with a running maximum, number clusters with a cumulative sum
 and fuse with ``scatter_add``. No per-pixel loops.
 
-The neighbourhood test is evaluated as ``mu_j <= mu_i + radius`` on the sorted values; it can
-differ from scikit-learn's Euclidean distance only when ``|mu_j - mu_i|`` is within one rounding
-error of ``radius``.
+With ``min_pts <= 2`` (the paper's 2) every point with a neighbour is a core point, so the
+clusters are the runs of sorted points whose consecutive gaps are ``<= radius`` and no
+neighbourhood is counted. For larger ``min_pts`` the neighbourhood test is evaluated as
+``mu_j <= mu_i + radius`` on the sorted values. Either test can differ from scikit-learn's
+Euclidean distance only when ``|mu_j - mu_i|`` is within one rounding error of ``radius``.
 """
 
 from __future__ import annotations
@@ -169,23 +171,36 @@ def _cluster_rows(
     valid = valid.gather(1, perm)
     is_label = perm == n
 
-    # Neighbourhood sizes (valid points sort first, invalid ones sit at +inf).
-    s_last = s.permute(0, 2, 3, 1).contiguous()
-    upper = torch.searchsorted(s_last, s_last + radius, right=True)
-    lower = torch.searchsorted(s_last, s_last - radius, right=False)
-    count = (upper - lower).permute(0, 3, 1, 2)
-    core = valid & (count >= min_pts)
+    if min_pts <= 2:
+        # Every point with a neighbour is a core point, so there are no border points and
+        # clusters are the runs of sorted points with gaps <= radius: no neighbourhood counts.
+        gap_prev = s - torch.cat([torch.full_like(s[:, :1], -inf), s[:, :-1]], 1)
+        if min_pts <= 1:
+            core = valid
+        else:
+            gap_next = torch.cat([s[:, 1:], torch.full_like(s[:, :1], inf)], 1) - s
+            core = valid & ((gap_prev <= radius) | (gap_next <= radius))
+        start = core & (gap_prev > radius)
+        border = torch.zeros_like(core)
+        singleton = valid & ~core & (is_label | (not drop_noise))
+    else:
+        # Neighbourhood sizes (valid points sort first, invalid ones sit at +inf).
+        s_last = s.permute(0, 2, 3, 1).contiguous()
+        upper = torch.searchsorted(s_last, s_last + radius, right=True)
+        lower = torch.searchsorted(s_last, s_last - radius, right=False)
+        count = (upper - lower).permute(0, 3, 1, 2)
+        core = valid & (count >= min_pts)
 
-    # Clusters start at a core whose previous core lies more than radius below it.
-    prev_core = running_max(torch.where(core, s, -inf), 1)
-    prev_core = torch.cat([torch.full_like(s[:, :1], -inf), prev_core[:, :-1]], 1)
-    start = core & (s - prev_core > radius)
+        # Clusters start at a core whose previous core lies more than radius below it.
+        prev_core = running_max(torch.where(core, s, -inf), 1)
+        prev_core = torch.cat([torch.full_like(s[:, :1], -inf), prev_core[:, :-1]], 1)
+        start = core & (s - prev_core > radius)
 
-    next_core = running_min_reversed(torch.where(core, s, inf), 1)
-    near_left = valid & ~core & (s - prev_core <= radius)
-    near_right = valid & ~core & (next_core - s <= radius)
-    border = near_left | near_right
-    singleton = valid & ~core & ~border & (is_label | (not drop_noise))
+        next_core = running_min_reversed(torch.where(core, s, inf), 1)
+        near_left = valid & ~core & (s - prev_core <= radius)
+        near_right = valid & ~core & (next_core - s <= radius)
+        border = near_left | near_right
+        singleton = valid & ~core & ~border & (is_label | (not drop_noise))
     opens = start | singleton
     ids = opens.to(torch.int64).cumsum(1) - 1  # cluster of the last opening at or before i
 
