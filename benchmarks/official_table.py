@@ -146,8 +146,8 @@ def main() -> None:
         for kind in kinds:
             r = res[kind]
             ratio = ""
-            base = "release_" + kind.split("_")[1].rstrip("8")
-            if not kind.startswith(("release", "sum")) and base in res:
+            base = "release_" + kind.split("_")[-1].rstrip("8")
+            if kind != "sum" and not kind.startswith("release") and base in res:
                 ratio = f"{res[base]['ms'] / r['ms']:.1f}"
             print(
                 f"{size:>9} {kind:>16} {r['ms']:9.1f} {r['cpu']:9.1f} {r['peak']:8.1f} {ratio:>9}"

@@ -145,7 +145,23 @@ def dme(prob: Tensor, *, check_values: bool = True, dtype: torch.dtype | None = 
     return out.to(dtype or prob.dtype)
 
 
-class SoftArgmin(nn.Module):
+class _Estimator(nn.Module):
+    """Shared module form of the estimators: holds ``check_values`` and ``dtype``."""
+
+    def __init__(self, *, check_values: bool = True, dtype: torch.dtype | None = None) -> None:
+        super().__init__()
+        _check_dtype(dtype)
+        self.check_values = check_values
+        self.dtype = dtype
+
+    def _estimate(self, prob: Tensor, *, check_values: bool, dtype: torch.dtype | None) -> Tensor:
+        raise NotImplementedError  # pragma: no cover - each subclass names its function
+
+    def forward(self, prob: Tensor) -> Tensor:
+        return self._estimate(prob, check_values=self.check_values, dtype=self.dtype)
+
+
+class SoftArgmin(_Estimator):
     """Module form of :func:`soft_argmin`.
 
     Args:
@@ -157,17 +173,10 @@ class SoftArgmin(nn.Module):
         - output: (B, H, W)
     """
 
-    def __init__(self, *, check_values: bool = True, dtype: torch.dtype | None = None) -> None:
-        super().__init__()
-        _check_dtype(dtype)
-        self.check_values = check_values
-        self.dtype = dtype
-
-    def forward(self, prob: Tensor) -> Tensor:
-        return soft_argmin(prob, check_values=self.check_values, dtype=self.dtype)
+    _estimate = staticmethod(soft_argmin)
 
 
-class ArgmaxDisparity(nn.Module):
+class ArgmaxDisparity(_Estimator):
     """Module form of :func:`argmax_disparity`.
 
     Args:
@@ -179,17 +188,10 @@ class ArgmaxDisparity(nn.Module):
         - output: (B, H, W)
     """
 
-    def __init__(self, *, check_values: bool = True, dtype: torch.dtype | None = None) -> None:
-        super().__init__()
-        _check_dtype(dtype)
-        self.check_values = check_values
-        self.dtype = dtype
-
-    def forward(self, prob: Tensor) -> Tensor:
-        return argmax_disparity(prob, check_values=self.check_values, dtype=self.dtype)
+    _estimate = staticmethod(argmax_disparity)
 
 
-class DME(nn.Module):
+class DME(_Estimator):
     """Module form of :func:`dme`, the dominant-modal estimator of ADL (CVPR 2024).
 
     Args:
@@ -201,11 +203,4 @@ class DME(nn.Module):
         - output: (B, H, W)
     """
 
-    def __init__(self, *, check_values: bool = True, dtype: torch.dtype | None = None) -> None:
-        super().__init__()
-        _check_dtype(dtype)
-        self.check_values = check_values
-        self.dtype = dtype
-
-    def forward(self, prob: Tensor) -> Tensor:
-        return dme(prob, check_values=self.check_values, dtype=self.dtype)
+    _estimate = staticmethod(dme)

@@ -233,7 +233,22 @@ def _d1_outliers(err: Tensor, gt: Tensor) -> Tensor:
     return ~((err <= _D1_PIXELS) | (err <= _D1_RELATIVE * gt.abs()))
 
 
-class EPE(nn.Module):
+class _Metric(nn.Module):
+    """Shared module form of the metrics: holds ``max_disp`` and ``reduction``."""
+
+    def __init__(self, *, max_disp: float | None = None, reduction: Reduction = "pixels") -> None:
+        super().__init__()
+        self.max_disp = _check_max_disp(max_disp)
+        self.reduction = check_choice("reduction", reduction, REDUCTIONS)
+
+    def _metric(self, pred: Tensor, disp: Tensor, valid_mask: Tensor | None, **kw) -> Tensor:
+        raise NotImplementedError  # pragma: no cover - each subclass names its function
+
+    def forward(self, pred: Tensor, disp: Tensor, valid_mask: Tensor | None = None) -> Tensor:
+        return self._metric(pred, disp, valid_mask, max_disp=self.max_disp, reduction=self.reduction)
+
+
+class EPE(_Metric):
     """Module form of :func:`epe`.
 
     Args:
@@ -245,16 +260,10 @@ class EPE(nn.Module):
         - output: () or (B,)
     """
 
-    def __init__(self, *, max_disp: float | None = None, reduction: Reduction = "pixels") -> None:
-        super().__init__()
-        self.max_disp = _check_max_disp(max_disp)
-        self.reduction = check_choice("reduction", reduction, REDUCTIONS)
-
-    def forward(self, pred: Tensor, disp: Tensor, valid_mask: Tensor | None = None) -> Tensor:
-        return epe(pred, disp, valid_mask, max_disp=self.max_disp, reduction=self.reduction)
+    _metric = staticmethod(epe)
 
 
-class BadPixelRate(nn.Module):
+class BadPixelRate(_Metric):
     """Module form of :func:`bad_pixel_rate`.
 
     Args:
@@ -270,18 +279,14 @@ class BadPixelRate(nn.Module):
     def __init__(
         self, threshold: float, *, max_disp: float | None = None, reduction: Reduction = "pixels"
     ) -> None:
-        super().__init__()
+        super().__init__(max_disp=max_disp, reduction=reduction)
         self.threshold = float(check_number("threshold", threshold, minimum=0.0))
-        self.max_disp = _check_max_disp(max_disp)
-        self.reduction = check_choice("reduction", reduction, REDUCTIONS)
 
-    def forward(self, pred: Tensor, disp: Tensor, valid_mask: Tensor | None = None) -> Tensor:
-        return bad_pixel_rate(
-            pred, disp, self.threshold, valid_mask, max_disp=self.max_disp, reduction=self.reduction
-        )
+    def _metric(self, pred: Tensor, disp: Tensor, valid_mask: Tensor | None, **kw) -> Tensor:
+        return bad_pixel_rate(pred, disp, self.threshold, valid_mask, **kw)
 
 
-class D1(nn.Module):
+class D1(_Metric):
     """Module form of :func:`d1`.
 
     Args:
@@ -293,13 +298,7 @@ class D1(nn.Module):
         - output: () or (B,)
     """
 
-    def __init__(self, *, max_disp: float | None = None, reduction: Reduction = "pixels") -> None:
-        super().__init__()
-        self.max_disp = _check_max_disp(max_disp)
-        self.reduction = check_choice("reduction", reduction, REDUCTIONS)
-
-    def forward(self, pred: Tensor, disp: Tensor, valid_mask: Tensor | None = None) -> Tensor:
-        return d1(pred, disp, valid_mask, max_disp=self.max_disp, reduction=self.reduction)
+    _metric = staticmethod(d1)
 
 
 class StereoMetrics:
