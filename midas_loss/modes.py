@@ -75,7 +75,10 @@ def _peaks(x: Tensor, asc: Tensor, desc: Tensor, eps: float) -> Tensor:
 
 
 def _row_chunks(b: int, d: int, h: int, w: int) -> list[tuple[int, int]]:
-    rows = max(1, CHUNK_ELEMENTS // max(1, b * d * w))
+    # At most CHUNK_ELEMENTS, and at most a quarter of the volume: the work space is about 35
+    # bytes per chunk element (~9 float32 elements), so the extra memory stays near 2x the input.
+    budget = min(CHUNK_ELEMENTS, max(b * d * w, (b * d * h * w) // 4))
+    rows = max(1, budget // max(1, b * d * w))
     return [(r, min(h, r + rows)) for r in range(0, h, rows)]
 
 
