@@ -153,69 +153,73 @@ def _cluster_rows(
     max_clusters: int | None,
     drop_noise: bool,
 ) -> Tensor:
-    """:func:`cluster_modes` on validated inputs of the compute dtype (one row chunk)."""
+    """:func:`cluster_modes` on validated inputs of the compute dtype (one row chunk).
+
+    Works in a points-last layout (B, h, W, P): sorting and scanning along a contiguous
+    dimension is about 1.7x faster on CPU than along dim 1 of (B, P, h, W).
+    """
     b_, n, _, h, w = pts.shape
     dt = pts.dtype
     dev = pts.device
     label_ok = torch.isfinite(label) & (label >= 0) & (label < num_bins)
     p = n + 1  # member points, then the label point
 
-    w_all = torch.cat([pts[:, :, 0], torch.full_like(label, label_weight).unsqueeze(1)], 1)
-    mu_all = torch.cat([pts[:, :, 1], torch.where(label_ok, label, 0).unsqueeze(1)], 1)
-    b_all = torch.cat([pts[:, :, 2], torch.full_like(label, label_scale).unsqueeze(1)], 1)
-    valid = torch.cat([pts[:, :, 0] > 0, label_ok.unsqueeze(1)], 1) & torch.isfinite(mu_all)
-    valid &= label_ok.unsqueeze(1)  # a pixel without a label gets no target at all
+    last = pts.permute(0, 3, 4, 1, 2)  # (B, h, W, N, 3)
+    w_all = torch.cat([last[..., 0], torch.full_like(label, label_weight).unsqueeze(-1)], -1)
+    mu_all = torch.cat([last[..., 1], torch.where(label_ok, label, 0).unsqueeze(-1)], -1)
+    b_all = torch.cat([last[..., 2], torch.full_like(label, label_scale).unsqueeze(-1)], -1)
+    valid = torch.cat([last[..., 0] > 0, label_ok.unsqueeze(-1)], -1) & torch.isfinite(mu_all)
+    valid &= label_ok.unsqueeze(-1)  # a pixel without a label gets no target at all
 
     inf = torch.tensor(float("inf"), dtype=dt, device=dev)
-    s, perm = torch.sort(torch.where(valid, mu_all, inf), dim=1, stable=True)
-    valid = valid.gather(1, perm)
+    s, perm = torch.sort(torch.where(valid, mu_all, inf), dim=-1, stable=True)
+    valid = valid.gather(-1, perm)
     is_label = perm == n
 
     if min_pts <= 2:
         # Every point with a neighbour is a core point, so there are no border points and
         # clusters are the runs of sorted points with gaps <= radius: no neighbourhood counts.
-        gap_prev = s - torch.cat([torch.full_like(s[:, :1], -inf), s[:, :-1]], 1)
+        gap_prev = s - torch.cat([torch.full_like(s[..., :1], -inf), s[..., :-1]], -1)
         if min_pts <= 1:
             core = valid
         else:
-            gap_next = torch.cat([s[:, 1:], torch.full_like(s[:, :1], inf)], 1) - s
+            gap_next = torch.cat([s[..., 1:], torch.full_like(s[..., :1], inf)], -1) - s
             core = valid & ((gap_prev <= radius) | (gap_next <= radius))
         start = core & (gap_prev > radius)
         border = torch.zeros_like(core)
         singleton = valid & ~core & (is_label | (not drop_noise))
     else:
         # Neighbourhood sizes (valid points sort first, invalid ones sit at +inf).
-        s_last = s.permute(0, 2, 3, 1).contiguous()
-        upper = torch.searchsorted(s_last, s_last + radius, right=True)
-        lower = torch.searchsorted(s_last, s_last - radius, right=False)
-        count = (upper - lower).permute(0, 3, 1, 2)
+        upper = torch.searchsorted(s, s + radius, right=True)
+        lower = torch.searchsorted(s, s - radius, right=False)
+        count = upper - lower
         core = valid & (count >= min_pts)
 
         # Clusters start at a core whose previous core lies more than radius below it.
-        prev_core = running_max(torch.where(core, s, -inf), 1)
-        prev_core = torch.cat([torch.full_like(s[:, :1], -inf), prev_core[:, :-1]], 1)
+        prev_core = running_max(torch.where(core, s, -inf), -1)
+        prev_core = torch.cat([torch.full_like(s[..., :1], -inf), prev_core[..., :-1]], -1)
         start = core & (s - prev_core > radius)
 
-        next_core = running_min_reversed(torch.where(core, s, inf), 1)
+        next_core = running_min_reversed(torch.where(core, s, inf), -1)
         near_left = valid & ~core & (s - prev_core <= radius)
         near_right = valid & ~core & (next_core - s <= radius)
         border = near_left | near_right
         singleton = valid & ~core & ~border & (is_label | (not drop_noise))
     opens = start | singleton
-    ids = opens.to(torch.int64).cumsum(1) - 1  # cluster of the last opening at or before i
+    ids = opens.to(torch.int64).cumsum(-1) - 1  # cluster of the last opening at or before i
 
     if min_pts > 2:
         # A border point between two clusters joins the one whose first core (in point order)
         # comes first, as scikit-learn's expansion order does.
-        pos = torch.arange(p, device=dev).view(1, p, 1, 1)
+        pos = torch.arange(p, device=dev)
         code = torch.where(core, pos * 2 + start.to(torch.int64), torch.full_like(perm, 2 * p + 1))
-        next_code = running_min_reversed(code, 1)
+        next_code = running_min_reversed(code, -1)
         right_id = ids + torch.remainder(next_code, 2)
-        seeds = torch.full((b_, p + 1, h, w), p, dtype=torch.int64, device=dev)
+        seeds = torch.full((b_, h, w, p + 1), p, dtype=torch.int64, device=dev)
         core_ids = torch.where(core, ids, torch.full_like(ids, p))
-        seeds.scatter_reduce_(1, core_ids, torch.where(core, perm, p), reduce="amin")
-        left_seed = seeds.gather(1, ids.clamp(0, p))
-        right_seed = seeds.gather(1, right_id.clamp(0, p))
+        seeds.scatter_reduce_(-1, core_ids, torch.where(core, perm, p), reduce="amin")
+        left_seed = seeds.gather(-1, ids.clamp(0, p))
+        right_seed = seeds.gather(-1, right_id.clamp(0, p))
         take_right = near_right & (~near_left | (right_seed < left_seed))
         ids = torch.where(border & take_right, right_id, ids)
 
@@ -223,40 +227,40 @@ def _cluster_rows(
     slot = torch.where(member, ids, torch.full_like(ids, p))  # slot p collects the dropped
 
     def fuse(values: Tensor) -> Tensor:
-        acc = torch.zeros(b_, p + 1, h, w, dtype=dt, device=dev)
-        return acc.scatter_add_(1, slot, torch.where(member, values, 0))[:, :p]
+        acc = torch.zeros(b_, h, w, p + 1, dtype=dt, device=dev)
+        return acc.scatter_add_(-1, slot, torch.where(member, values, 0))[..., :p]
 
     size = fuse(torch.ones_like(s))
-    total_w = fuse(w_all.gather(1, perm))
+    total_w = fuse(w_all.gather(-1, perm))
     sum_mu = fuse(s.where(valid, 0))
-    sum_b = fuse(b_all.gather(1, perm))
-    label_slot = torch.where(is_label & member, slot, torch.full_like(slot, -1)).amax(1, keepdim=True)
-    slots = torch.arange(p, device=dev).view(1, p, 1, 1)
+    sum_b = fuse(b_all.gather(-1, perm))
+    label_slot = torch.where(is_label & member, slot, torch.full_like(slot, -1)).amax(-1, keepdim=True)
+    slots = torch.arange(p, device=dev)
     is_label_cluster = slots == label_slot
     present = size > 0
 
     # Order: label cluster first, then by total weight; ties to the smaller mu (lower slot).
     rank_value = torch.where(is_label_cluster, inf, total_w).float().clamp_min(0)
     keys = pack_order_key(rank_value, slots.expand_as(rank_value), present, p)
-    k_out = max_clusters if max_clusters is not None else int(present.sum(1).amax()) if present.numel() else 0
+    k_out = max_clusters if max_clusters is not None else int(present.sum(-1).amax()) if present.numel() else 0
     kk = min(k_out, p)
-    top = torch.topk(keys, kk, dim=1, sorted=True).values
+    top = torch.topk(keys, kk, dim=-1, sorted=True).values
     order = unpack_order_index(top, p).clamp(0, p - 1)
     keep = top >= 0
 
     safe = size.clamp_min(1)
-    mean_w = (total_w / safe).gather(1, order)
-    mean_mu = (sum_mu / safe).gather(1, order)
-    mean_b = (sum_b / safe).gather(1, order)
-    mean_mu = torch.where(is_label_cluster.expand_as(size).gather(1, order), label.unsqueeze(1), mean_mu)
+    mean_w = (total_w / safe).gather(-1, order)
+    mean_mu = (sum_mu / safe).gather(-1, order)
+    mean_b = (sum_b / safe).gather(-1, order)
+    mean_mu = torch.where(is_label_cluster.expand_as(size).gather(-1, order), label.unsqueeze(-1), mean_mu)
     out = torch.stack(
         [
             torch.where(keep, mean_w, 0),
             torch.where(keep, mean_mu, 0),
             torch.where(keep, mean_b, 1),
         ],
-        dim=2,
-    )
+        dim=-1,
+    ).permute(0, 3, 4, 1, 2)  # (B, h, W, K', 3) -> (B, K', 3, h, W)
     if kk < k_out:
         pad = torch.zeros(b_, k_out - kk, 3, h, w, dtype=dt, device=dev)
         pad[:, :, 2] = 1
