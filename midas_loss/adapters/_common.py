@@ -352,3 +352,13 @@ def rebound(module: types.ModuleType, name: str, value: Any) -> Iterator[None]:
         yield
     finally:
         setattr(module, name, old)
+
+
+def resolve_module(module: types.ModuleType | None, name: str, repo: str) -> types.ModuleType:
+    """The given upstream model module, or the imported ``sys.modules[name]``."""
+    if module is not None:
+        return module
+    mod = sys.modules.get(name)
+    if mod is None:
+        raise ValueError(f"module: {name!r} is not imported; import the {repo} models first")
+    return mod

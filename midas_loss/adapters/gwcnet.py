@@ -9,7 +9,6 @@ unconditionally (the patch's ``--cpu`` flag calls :func:`cpu_compat`).
 from __future__ import annotations
 
 import os
-import sys
 import types
 from typing import Any
 
@@ -22,6 +21,7 @@ from ._common import (
     import_upstream,
     load_state_dict,
     no_cuda,
+    resolve_module,
     upstream_path,
 )
 from .capture import VolumeCapture, capture_volumes
@@ -37,12 +37,7 @@ ENV = "MIDAS_GWCNET"
 
 
 def _module(module: types.ModuleType | None) -> types.ModuleType:
-    if module is not None:
-        return module
-    mod = sys.modules.get(MODULE)
-    if mod is None:
-        raise ValueError(f"module: {MODULE!r} is not imported; import the GwcNet models first")
-    return mod
+    return resolve_module(module, MODULE, "GwcNet")
 
 
 def capture(

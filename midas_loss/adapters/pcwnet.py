@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import contextlib
 import os
-import sys
 import types
 from collections.abc import Iterator
 from typing import Any
@@ -40,6 +39,7 @@ from ._common import (
     import_upstream,
     load_state_dict,
     no_cuda,
+    resolve_module,
     upstream_path,
 )
 from .capture import VolumeCapture, capture_volumes
@@ -92,12 +92,7 @@ def warp(x: Tensor, disp: Tensor, *, align_corners: bool = False) -> Tensor:
 
 
 def _module(module: types.ModuleType | None) -> types.ModuleType:
-    if module is not None:
-        return module
-    mod = sys.modules.get(MODULE)
-    if mod is None:
-        raise ValueError(f"module: {MODULE!r} is not imported; import the PCWNet models first")
-    return mod
+    return resolve_module(module, MODULE, "PCWNet")
 
 
 def capture(

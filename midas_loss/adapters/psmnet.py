@@ -18,7 +18,6 @@ BatchNorm, so training inputs must be at least 256x512 at batch 1. The upstream 
 from __future__ import annotations
 
 import os
-import sys
 import types
 from typing import Any
 
@@ -32,6 +31,7 @@ from ._common import (
     import_upstream,
     load_state_dict,
     no_cuda,
+    resolve_module,
     upstream_path,
 )
 from .capture import VolumeCapture, capture_volumes
@@ -47,12 +47,7 @@ ENV = "MIDAS_PSMNET"
 
 
 def _module(module: types.ModuleType | None) -> types.ModuleType:
-    if module is not None:
-        return module
-    mod = sys.modules.get(MODULE)
-    if mod is None:
-        raise ValueError(f"module: {MODULE!r} is not imported; import the PSMNet models first")
-    return mod
+    return resolve_module(module, MODULE, "PSMNet")
 
 
 def capture(
