@@ -18,10 +18,10 @@ import sys
 import torch
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from _volumes import ensemble  # noqa: E402
+from _volumes import ensemble
 
-from midas_loss import count_modes, midas_target  # noqa: E402
-from midas_loss.mixture import render_mixture  # noqa: E402
+from midas_loss import count_modes, midas_target
+from midas_loss.mixture import render_mixture
 
 FAMILIES = {"rough (median ~10 modes)": {"floor": 0.05, "roughness": 1.0},
             "very rough (median ~74 modes)": {"floor": 0.2, "roughness": 0.5}}

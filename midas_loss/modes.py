@@ -52,7 +52,13 @@ import torch
 from torch import Tensor
 
 from ._checks import check_number, check_optional_int, check_volume
-from ._scan import index_dtype, pack_order_key, running_max, running_min_reversed, unpack_order_index
+from ._scan import (
+    index_dtype,
+    pack_order_key,
+    running_max,
+    running_min_reversed,
+    unpack_order_index,
+)
 
 __all__ = ["count_modes", "find_modes"]
 

@@ -39,7 +39,7 @@ def algorithm1(
 
 def find_modes_reference(vol: np.ndarray, eps: float = 1e-3, sigma: float = 1e-3, max_modes=None, sub=None):
     """Algorithm 1 over a (B, D, H, W) array; returns (B, K, 3, H, W) float64, K as find_modes."""
-    b_, d_, h_, w_ = vol.shape
+    b_, _, h_, w_ = vol.shape
     per = {}
     for b in range(b_):
         for y in range(h_):

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 import torch
@@ -148,11 +150,11 @@ class TestErrors:
 
     def test_hyper_parameters(self) -> None:
         m, d = torch.zeros(1, 2, 3, 1, 1), torch.zeros(1, 1, 1)
-        with pytest.raises(ValueError, match="radius: expected a value >= 0.0, got -1"):
+        with pytest.raises(ValueError, match=re.escape("radius: expected a value >= 0.0, got -1")):
             cluster_modes(m, d, 8, radius=-1)
-        with pytest.raises(ValueError, match="min_pts: expected a value >= 1, got 0"):
+        with pytest.raises(ValueError, match=re.escape("min_pts: expected a value >= 1, got 0")):
             cluster_modes(m, d, 8, min_pts=0)
-        with pytest.raises(ValueError, match="label_scale: expected a value > 0.0, got 0"):
+        with pytest.raises(ValueError, match=re.escape("label_scale: expected a value > 0.0, got 0")):
             cluster_modes(m, d, 8, label_scale=0)
 
 

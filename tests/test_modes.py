@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 import torch
@@ -180,7 +182,7 @@ class TestErrors:
             find_modes(torch.rand(8, 2, 2))
 
     def test_dtype(self) -> None:
-        with pytest.raises(TypeError, match="prob: expected a floating-point tensor.*got dtype torch.int64"):
+        with pytest.raises(TypeError, match=r"prob: expected a floating-point tensor.*got dtype torch\.int64"):
             find_modes(torch.ones(1, 4, 2, 2, dtype=torch.int64))
 
     def test_nan(self) -> None:
@@ -192,17 +194,17 @@ class TestErrors:
     def test_negative(self) -> None:
         p = torch.rand(1, 4, 2, 2)
         p[0, 1, 0, 0] = -0.5
-        with pytest.raises(ValueError, match="prob: expected non-negative probabilities, got minimum -0.5"):
+        with pytest.raises(ValueError, match=re.escape("prob: expected non-negative probabilities, got minimum -0.5")):
             find_modes(p)
 
     def test_thresholds(self) -> None:
-        with pytest.raises(ValueError, match="sigma: expected a value >= 0.0, got -0.1"):
+        with pytest.raises(ValueError, match=re.escape("sigma: expected a value >= 0.0, got -0.1")):
             find_modes(torch.rand(1, 4, 2, 2), sigma=-0.1)
-        with pytest.raises(ValueError, match="max_modes: expected a value >= 1, got 0"):
+        with pytest.raises(ValueError, match=re.escape("max_modes: expected a value >= 1, got 0")):
             find_modes(torch.rand(1, 4, 2, 2), max_modes=0)
-        with pytest.raises(TypeError, match="max_modes: expected an integer, got float 2.5"):
+        with pytest.raises(TypeError, match=re.escape("max_modes: expected an integer, got float 2.5")):
             find_modes(torch.rand(1, 4, 2, 2), max_modes=2.5)
 
     def test_tensor_type(self) -> None:
-        with pytest.raises(TypeError, match="prob: expected a torch.Tensor, got ndarray"):
+        with pytest.raises(TypeError, match=re.escape("prob: expected a torch.Tensor, got ndarray")):
             find_modes(np.zeros((1, 4, 2, 2)))
