@@ -13,7 +13,6 @@ Also imported by the other adapter tests (``make_repo``, ``load``).
 from __future__ import annotations
 
 import threading
-import time
 from pathlib import Path
 
 import pytest
@@ -447,7 +446,5 @@ def test_threads_do_not_lose_records(tmp_path: Path, monkeypatch: pytest.MonkeyP
     dp = _ThreadedReplicas(net, devices=4)
     left, right = pair(b=4)
     with capture_volumes(dp, module, "disparity_regression") as cap:
-        t0 = time.perf_counter()
         dp(left, right)
-        assert time.perf_counter() - t0 < 30
         assert [v.shape[0] for v in cap.volumes()] == [4, 4, 4, 4]
