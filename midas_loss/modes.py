@@ -149,16 +149,7 @@ def _chunk_modes(x: Tensor, eps: float, sigma: float, k: int | None) -> Tensor:
     hi = hi - lost_hi.to(torch.int64)
 
     # Interval sums from prefix sums S[i] = sum_{d < i}.
-    # (Products d * p in float32 or wider: relative error 6e-8, no cancellation; the running
-    # sums, where cancellation happens, in float64.)
-    s0 = x.new_empty((b, d + 1, h, w), dtype=torch.float64)
-    s1 = torch.empty_like(s0)
-    s0[:, :1] = 0
-    s1[:, :1] = 0
-    torch.cumsum(x, 1, dtype=torch.float64, out=s0[:, 1:])
-    xw = x if x.dtype in (torch.float32, torch.float64) else x.float()
-    torch.cumsum(xw * torch.arange(d, device=x.device, dtype=xw.dtype).view(1, d, 1, 1), 1, dtype=torch.float64, out=s1[:, 1:])
-    del xw
+    s0, s1 = _prefix_sums(x)
     w0 = s0.gather(1, hi + 1) - s0.gather(1, lo)
     w1 = s1.gather(1, hi + 1) - s1.gather(1, lo)
     # Prefix sums lose mass below ~1e-16 of the pixel's total; such a mode (possible only with
@@ -182,6 +173,28 @@ def _chunk_modes(x: Tensor, eps: float, sigma: float, k: int | None) -> Tensor:
         dim=2,
     )
     return params.to(out_dtype)
+
+
+def _prefix_sums(x: Tensor) -> tuple[Tensor, Tensor]:
+    """Float64 prefix sums S0[i] = sum_{d < i} p_d and S1[i] = sum_{d < i} d * p_d.
+
+    Shape:
+        - x: (B, D, h, W)
+        - output: two (B, D + 1, h, W) float64 tensors
+    """
+    b, d, h, w = x.shape
+    s = x.new_empty((2, b, d + 1, h, w), dtype=torch.float64)
+    s[:, :, 0] = 0
+    s[0, :, 1:] = x
+    torch.mul(s[0, :, 1:], torch.arange(d, device=x.device, dtype=torch.float64).view(1, d, 1, 1), out=s[1, :, 1:])
+    if x.device.type == "cpu":
+        # ATen's CPU cumsum along a middle dimension runs ~4x slower than adding the (h, W)
+        # planes one bin at a time (a loop over the shape, not over data).
+        for i in range(2, d + 1):
+            s[:, :, i] += s[:, :, i - 1]
+    else:
+        torch.cumsum(s, 2, out=s)
+    return s[0], s[1]
 
 
 def _empty_params(b: int, k: int, h: int, w: int, device: torch.device, dtype: torch.dtype) -> Tensor:

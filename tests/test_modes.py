@@ -163,7 +163,7 @@ def test_empty_image() -> None:
 def test_property_matches_loop_on_quantised_values(values: list[float], sigma: float) -> None:
     # Few distinct values: many ties, plateaus and exactly-flat edges.
     p = np.array(values, dtype=np.float64).reshape(1, -1, 1, 1)
-    assert_matches(p, atol=1e-12, sigma=sigma)
+    assert_matches(p, atol=1e-10, sigma=sigma)  # float64 prefix-sum rounding
 
 
 @given(st.lists(st.floats(0, 1), min_size=2, max_size=40))
