@@ -6,9 +6,9 @@ import math
 
 import pytest
 import torch
+from _dispatch import RecordSizes
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from torch.utils._python_dispatch import TorchDispatchMode
 
 from midas_loss.mixture import (
     MIN_SCALE,
@@ -216,21 +216,6 @@ def test_render_special_modes():
         out[:, 4], torch.full((d,), 1.0 / d, dtype=torch.float64), rtol=1e-5, atol=0
     )
     assert out[2, 5] == 0.5 and out[12, 5] == 0.5
-
-
-class RecordSizes(TorchDispatchMode):
-    """Records the number of elements of every tensor that an operation returns."""
-
-    def __init__(self):
-        super().__init__()
-        self.sizes = []
-
-    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
-        out = func(*args, **(kwargs or {}))
-        for t in out if isinstance(out, (tuple, list)) else (out,):
-            if isinstance(t, torch.Tensor):
-                self.sizes.append(t.numel())
-        return out
 
 
 def test_render_never_builds_a_bkdhw_tensor():
