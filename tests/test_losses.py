@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import pytest
 import torch
+from _dispatch import RecordSizes
 
 from midas_loss.losses import (
     GWCNET_WEIGHTS,
@@ -284,20 +285,6 @@ def test_saved_memory_is_per_pixel_parameters_only():
 
 
 def test_no_bkdhw_tensor_in_forward_or_backward():
-    from torch.utils._python_dispatch import TorchDispatchMode
-
-    class RecordSizes(TorchDispatchMode):
-        def __init__(self):
-            super().__init__()
-            self.sizes = []
-
-        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
-            out = func(*args, **(kwargs or {}))
-            for t in out if isinstance(out, (tuple, list)) else (out,):
-                if isinstance(t, torch.Tensor):
-                    self.sizes.append(t.numel())
-            return out
-
     b, k, d, h, w = 2, 5, 64, 8, 6
     prob, logits, params, disp = make_case(b=b, k=k, d=d, h=h, w=w, dtype=torch.float32)
     chunk = b * k * d * w * 2
