@@ -27,7 +27,6 @@ where a float32 blur's rounding picks other windows: see :func:`midas_loss.estim
 from __future__ import annotations
 
 import argparse
-import ctypes
 import json
 import os
 import subprocess
@@ -37,14 +36,6 @@ import time
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
 sys.path[:0] = [ROOT, HERE]  # the package and bench_estimators.py
-
-
-def _status_kib(field: str) -> int:
-    with open("/proc/self/status") as f:
-        for line in f:
-            if line.startswith(field + ":"):
-                return int(line.split()[1])
-    raise RuntimeError(f"{field} not in /proc/self/status")
 
 
 def _variants(num_bins: int) -> dict:
@@ -75,6 +66,7 @@ def _variants(num_bins: int) -> dict:
 def _child(variant: str, shape: tuple[int, int, int, int], threads: int) -> None:
     """Peak memory of one call of one variant, in this fresh process."""
     import torch
+    from _memory import peak_extra_mib
     from bench_estimators import multimodal_volume
 
     torch.set_num_threads(threads)
@@ -82,14 +74,9 @@ def _child(variant: str, shape: tuple[int, int, int, int], threads: int) -> None
     x = multimodal_volume(*shape)
     with torch.no_grad():
         fn(x)  # warm-up (one-time allocations, kernel caches)
-        ctypes.CDLL("libc.so.6").malloc_trim(0)
-        before = _status_kib("VmRSS")
-        with open("/proc/self/clear_refs", "w") as f:
-            f.write("5")  # reset VmHWM to the current resident size
-        out = fn(x)
-        peak = _status_kib("VmHWM")
+        out, peak = peak_extra_mib(lambda: fn(x))
     del out
-    print(json.dumps({"peak_mib": (peak - before) / 1024}))
+    print(json.dumps({"peak_mib": peak}))
 
 
 def _peak(variant: str, shape: str, threads: int) -> float:

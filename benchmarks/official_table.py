@@ -48,15 +48,8 @@ def release_functions(root: str | None) -> dict | None:
     return space
 
 
-def _status_mb(field: str) -> float:
-    with open("/proc/self/status") as f:
-        for line in f:
-            if line.startswith(field + ":"):
-                return int(line.split()[1]) / 1024
-    raise RuntimeError(f"no {field} in /proc/self/status")
-
-
 def child(kind: str, h: int, w: int, repeat: int, release: str | None) -> dict:
+    from _memory import peak_extra_mib
     from _volumes import ensemble, noisy_volume
 
     from midas_loss import cluster_modes, find_modes
@@ -86,16 +79,17 @@ def child(kind: str, h: int, w: int, repeat: int, release: str | None) -> dict:
             gt = torch.stack((torch.ones_like(disp), disp, torch.ones_like(disp) * 0.8), 1)
             pts = torch.cat((pts, gt.repeat(3, 1, 1, 1)))
             fn = lambda: rel["mode_clustering"](pts.clone(), radius=3, minpts=2)  # noqa: E731
-    with open("/proc/self/clear_refs", "w") as f:
-        f.write("5")  # reset the peak resident size (VmHWM) to the current one
-    before = _status_mb("VmRSS")
-    best, cpu = float("inf"), float("inf")
-    for _ in range(repeat):
-        t0, c0 = time.perf_counter(), time.process_time()
-        fn()
-        best, cpu = min(best, time.perf_counter() - t0), min(cpu, time.process_time() - c0)
-    peak = _status_mb("VmHWM")
-    return {"ms": best * 1e3, "cpu": cpu * 1e3, "peak": max(peak - before, 0.0)}
+
+    def timed() -> tuple[float, float]:
+        best, cpu = float("inf"), float("inf")
+        for _ in range(repeat):
+            t0, c0 = time.perf_counter(), time.process_time()
+            fn()
+            best, cpu = min(best, time.perf_counter() - t0), min(cpu, time.process_time() - c0)
+        return best, cpu
+
+    (best, cpu), peak = peak_extra_mib(timed)
+    return {"ms": best * 1e3, "cpu": cpu * 1e3, "peak": peak}
 
 
 def main() -> None:

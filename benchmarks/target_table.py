@@ -2,8 +2,9 @@
 
     python benchmarks/target_table.py [--sizes 128x256 256x512 540x960] [--threads 2]
 
-Each measurement runs in a fresh subprocess so that the peak-RSS growth (ru_maxrss after the
-call minus before it, the input already allocated) is that call's own extra memory. Times are
+Each measurement runs in a fresh subprocess; its extra memory is how far the resident size rose
+during one call above the resident size just before it (``VmHWM`` reset through
+``/proc/self/clear_refs``, the input already allocated). Times are
 the best of ``--repeat`` runs. ``read pass`` is ``prob.sum(1)`` on the same volume in the same
 process: ratios to it are comparable across machines.
 """
@@ -21,11 +22,10 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 
 
 def _child(kind: str, h: int, w: int, d: int, members: int, max_modes: int | None, repeat: int) -> dict:
-    import resource
-
     import torch
 
     sys.path.insert(0, HERE)
+    from _memory import peak_extra_mib
     from _volumes import ensemble, noisy_volume
 
     from midas_loss import cluster_modes, find_modes
@@ -42,19 +42,15 @@ def _child(kind: str, h: int, w: int, d: int, members: int, max_modes: int | Non
         prob = noisy_volume(1, d, h, w)
         input_bytes = prob.numel() * prob.element_size()
         read = best(lambda: prob.sum(1))
-        before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-        out = find_modes(prob, max_modes=max_modes, check_values=False)
+        out, extra = peak_extra_mib(lambda: find_modes(prob, max_modes=max_modes, check_values=False))
         t = best(lambda: find_modes(prob, max_modes=max_modes, check_values=False))
-        after = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-        return {"time": t, "read": read, "extra_mb": (after - before) / 1024, "input_mb": input_bytes / 2**20, "K": out.shape[1]}
+        return {"time": t, "read": read, "extra_mb": extra, "input_mb": input_bytes / 2**20, "K": out.shape[1]}
     probs, disp = ensemble(members, 1, d, h, w)
     modes = torch.cat([find_modes(p, max_modes=max_modes, check_values=False) for p in probs], 1)
     del probs
-    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    out = cluster_modes(modes, disp, d)
+    out, extra = peak_extra_mib(lambda: cluster_modes(modes, disp, d))
     t = best(lambda: cluster_modes(modes, disp, d))
-    after = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    return {"time": t, "extra_mb": (after - before) / 1024, "input_mb": modes.numel() * 4 / 2**20, "K": out.shape[1], "N": modes.shape[1]}
+    return {"time": t, "extra_mb": extra, "input_mb": modes.numel() * 4 / 2**20, "K": out.shape[1], "N": modes.shape[1]}
 
 
 def run(kind: str, h: int, w: int, args, max_modes: int | None) -> dict:
