@@ -167,8 +167,13 @@ def dominant_modal(x: Tensor, compute_dtype: torch.dtype) -> Tensor:
     offset = torch.where(
         keep_first, moment1 / mass1.clamp_min(tiny), moment2 / mass2.clamp_min(tiny)
     )
+    # The expectation of a mode lies inside its window in exact arithmetic; the division can
+    # round a hair outside (e.g. -2e-15 for a mode at bin 0), so it is clamped back.
+    lo = torch.where(keep_first, lo1.squeeze(1), lo2.squeeze(1)).to(x.dtype)
+    hi = torch.where(keep_first, hi1.squeeze(1), hi2.squeeze(1)).to(x.dtype)
+    estimate = torch.clamp(offset + centre, lo, hi)
     # An empty mode has mass 0 and moment 0: its estimate is 0, not the centre.
-    return torch.where(torch.maximum(mass1, mass2) > 0, offset + centre, offset)
+    return torch.where(torch.maximum(mass1, mass2) > 0, estimate, offset)
 
 
 def chunks(batch: int, height: int, per_row: int, budget: int) -> Iterator[tuple[slice, slice]]:

@@ -181,6 +181,24 @@ def test_dme_is_scale_invariant_and_mirror_symmetric() -> None:
     torch.testing.assert_close(dme(prob.flip(1)), (d - 1) - out, rtol=0, atol=1e-9)
 
 
+def test_dme_stays_inside_its_window_despite_rounding() -> None:
+    # Found by hypothesis in CI: a mode at bin 0 gave -1.8e-15 before the clamp.
+    g = torch.Generator().manual_seed(85)
+    prob = torch.rand(1, 22, 2, 3, generator=g, dtype=torch.float64)
+    prob = prob * (torch.rand(prob.shape, generator=g, dtype=torch.float64) < 0.3)
+    out = dme(prob)
+    assert bool(((out >= 0) & (out <= 21)).all())
+    np.testing.assert_allclose(out.numpy(), ref_dme(prob), rtol=0, atol=1e-9)
+    # Many sparse volumes: never outside [0, D-1].
+    for seed in range(300):
+        g = torch.Generator().manual_seed(seed)
+        for d in (2, 5, 22):
+            p = torch.rand(1, d, 2, 3, generator=g, dtype=torch.float64)
+            p = p * (torch.rand(p.shape, generator=g, dtype=torch.float64) < 0.3)
+            out = dme(p)
+            assert bool(((out >= 0) & (out <= d - 1)).all()), (seed, d)
+
+
 @settings(max_examples=25, deadline=None)
 @given(
     d=st.integers(min_value=1, max_value=40),
