@@ -52,6 +52,7 @@ import torch
 from torch import Tensor
 
 from ._checks import check_number, check_optional_int, check_volume
+from ._numba import Backend, use_numba
 from ._scan import (
     index_dtype,
     pack_order_key,
@@ -215,11 +216,14 @@ def find_modes(
     sigma: float = 1e-3,
     max_modes: int | None = None,
     check_values: bool = True,
+    backend: Backend = "auto",
 ) -> Tensor:
     """Separate each pixel's distribution into modes (Algorithm 1 of MIDAS).
 
     Exactly the paper's loop (see the module docstring), vectorized over all pixels and
-    processed in row chunks of about :data:`CHUNK_ELEMENTS` volume elements.
+    processed in row chunks of about :data:`CHUNK_ELEMENTS` volume elements; or, on a CPU
+    with numba installed, one compiled pass over each pixel's bins (the same rules; 5-15x
+    faster, and no work space beyond the output).
 
     Args:
         prob: Probability volume over disparity bins d = 0..D-1. It need not be normalised;
@@ -231,6 +235,12 @@ def find_modes(
             ``None`` keeps every mode; ``K`` is then the largest count over all pixels.
         check_values: Validate finiteness and signs (one device sync). Turn off in hot loops
             where the volume is known to be valid.
+        backend: ``"auto"``: the compiled numba kernel for float32/float64 CPU volumes when
+            numba is installed (``pip install "midas-loss[fast]"``), else the vectorized torch
+            code. ``"torch"`` or ``"numba"`` force one (``"numba"`` raises where it cannot
+            run). Both give the same modes; ``w``, ``mu``, ``b`` agree to float64 rounding
+            (the kernel sums each interval directly, the torch code takes prefix-sum
+            differences).
 
     Returns:
         Mode parameters, channels (w, mu, b) in extraction order; unused slots are (0, 0, 1).
@@ -239,7 +249,8 @@ def find_modes(
 
     Raises:
         TypeError: ``prob`` is not a floating tensor.
-        ValueError: wrong rank, NaN/inf or negative values, negative ``eps``/``sigma``.
+        ValueError: wrong rank, NaN/inf or negative values, negative ``eps``/``sigma``, an
+            unknown ``backend`` or ``backend="numba"`` where it cannot run.
 
     Shape:
         - prob: (B, D, H, W)
@@ -253,6 +264,10 @@ def find_modes(
     prob = check_volume("prob", prob, check_values=check_values)
     _check_thresholds(eps, sigma)
     max_modes = check_optional_int("max_modes", max_modes, minimum=1)
+    if use_numba(backend, prob):
+        from ._modes_numba import find_modes_numba
+
+        return find_modes_numba(prob, eps, sigma, max_modes)
     b, d, h, w = prob.shape
     parts = [_chunk_modes(prob[:, :, r0:r1], eps, sigma, max_modes) for r0, r1 in _row_chunks(b, d, h, w)]
     out_dtype = torch.promote_types(prob.dtype, torch.float32)
@@ -268,13 +283,16 @@ def find_modes(
     return torch.cat(padded, dim=3)
 
 
-def count_modes(prob: Tensor, *, eps: float = 1e-3, sigma: float = 1e-3) -> Tensor:
+def count_modes(
+    prob: Tensor, *, eps: float = 1e-3, sigma: float = 1e-3, backend: Backend = "auto"
+) -> Tensor:
     """Number of modes Algorithm 1 finds at each pixel (without computing them).
 
     Args:
         prob: Probability volume.
         eps: Peak threshold, as in :func:`find_modes`.
         sigma: Descent threshold, as in :func:`find_modes`.
+        backend: As in :func:`find_modes`.
 
     Returns:
         int64 counts.
@@ -285,6 +303,10 @@ def count_modes(prob: Tensor, *, eps: float = 1e-3, sigma: float = 1e-3) -> Tens
     """
     prob = check_volume("prob", prob)
     _check_thresholds(eps, sigma)
+    if use_numba(backend, prob):
+        from ._modes_numba import count_modes_numba
+
+        return count_modes_numba(prob, eps, sigma)
     b, d, h, w = prob.shape
     counts = []
     for r0, r1 in _row_chunks(b, d, h, w):

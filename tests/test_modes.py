@@ -7,12 +7,14 @@ import re
 import numpy as np
 import pytest
 import torch
+from _backends import BACKENDS
 from _reference import algorithm1, find_modes_reference
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import midas_loss.modes as modes_mod
 from midas_loss import count_modes, find_modes
+from midas_loss._numba import HAVE_NUMBA
 
 RNG = np.random.default_rng(1234)
 
@@ -29,25 +31,27 @@ def random_volume(b: int, d: int, h: int, w: int, *, noise: float = 0.01, peaks:
     return vol / vol.sum(1, keepdims=True)
 
 
-def assert_matches(vol: np.ndarray, *, atol: float, **kw) -> None:
+def assert_matches(vol: np.ndarray, *, atol: float, backend: str = "torch", **kw) -> None:
     ref = find_modes_reference(vol, **kw)
-    got = find_modes(torch.from_numpy(vol), **kw).double().numpy()
+    got = find_modes(torch.from_numpy(vol), backend=backend, **kw).double().numpy()
     assert got.shape == ref.shape
     np.testing.assert_allclose(got, ref, rtol=0, atol=atol)
 
 
+@pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("d", [1, 2, 5, 48, 192, 257, 400])
 @pytest.mark.parametrize("dtype", [np.float64, np.float32])
-def test_random_volumes_match_loop(d: int, dtype) -> None:
+def test_random_volumes_match_loop(d: int, dtype, backend: str) -> None:
     vol = random_volume(2, d, 3, 3).astype(dtype)
-    assert_matches(vol, atol=1e-9 if dtype == np.float64 else 2e-5 * max(d, 1))
+    assert_matches(vol, atol=1e-9 if dtype == np.float64 else 2e-5 * max(d, 1), backend=backend)
 
 
+@pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("sigma", [0.0, 1e-3, 0.02])
 @pytest.mark.parametrize("eps", [0.0, 1e-3, 0.05])
-def test_thresholds_match_loop(eps: float, sigma: float) -> None:
+def test_thresholds_match_loop(eps: float, sigma: float, backend: str) -> None:
     vol = random_volume(1, 64, 4, 4, noise=0.02)
-    assert_matches(vol, atol=1e-9, eps=eps, sigma=sigma)
+    assert_matches(vol, atol=1e-9, eps=eps, sigma=sigma, backend=backend)
 
 
 ADVERSARIAL = {
@@ -66,38 +70,42 @@ ADVERSARIAL = {
 }
 
 
+@pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("name", sorted(ADVERSARIAL))
-def test_adversarial_shapes(name: str) -> None:
+def test_adversarial_shapes(name: str, backend: str) -> None:
     p = np.array(ADVERSARIAL[name], dtype=np.float64)
-    assert_matches(p.reshape(1, -1, 1, 1), atol=1e-12)
+    assert_matches(p.reshape(1, -1, 1, 1), atol=1e-12, backend=backend)
 
 
-def test_wide_smooth_peak_is_cut_by_literal_sigma() -> None:
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_wide_smooth_peak_is_cut_by_literal_sigma(backend: str) -> None:
     d = np.arange(192)
     p = np.exp(-(((d - 96) / 40.0) ** 2))
     p /= p.sum()
-    cut = find_modes(torch.from_numpy(p).view(1, -1, 1, 1))
-    whole = find_modes(torch.from_numpy(p).view(1, -1, 1, 1), sigma=0.0)
+    cut = find_modes(torch.from_numpy(p).view(1, -1, 1, 1), backend=backend)
+    whole = find_modes(torch.from_numpy(p).view(1, -1, 1, 1), sigma=0.0, backend=backend)
     assert cut.shape[1] > 1  # the flat top stops the walk at sigma = 1e-3
     assert whole.shape[1] == 1 and whole[0, 0, 0, 0, 0] == pytest.approx(1.0)
-    assert_matches(p.reshape(1, -1, 1, 1), atol=1e-9)
+    assert_matches(p.reshape(1, -1, 1, 1), atol=1e-9, backend=backend)
 
 
-def test_spike_has_zero_scale_and_known_values() -> None:
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_spike_has_zero_scale_and_known_values(backend: str) -> None:
     p = torch.zeros(1, 10, 1, 1, dtype=torch.float64)
     p[0, 4] = 0.7
     p[0, 8] = 0.3
-    out = find_modes(p)[0, :, :, 0, 0]
+    out = find_modes(p, backend=backend)[0, :, :, 0, 0]
     torch.testing.assert_close(out, torch.tensor([[0.7, 4.0, 0.0], [0.3, 8.0, 0.0]], dtype=torch.float64))
 
 
-def test_max_modes_keeps_first_in_extraction_order() -> None:
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_max_modes_keeps_first_in_extraction_order(backend: str) -> None:
     vol = random_volume(1, 96, 5, 5, noise=0.03)
-    full = find_modes(torch.from_numpy(vol))
-    capped = find_modes(torch.from_numpy(vol), max_modes=3)
+    full = find_modes(torch.from_numpy(vol), backend=backend)
+    capped = find_modes(torch.from_numpy(vol), max_modes=3, backend=backend)
     assert capped.shape[1] == 3
     torch.testing.assert_close(capped, full[:, :3])
-    wide = find_modes(torch.from_numpy(vol), max_modes=full.shape[1] + 4)
+    wide = find_modes(torch.from_numpy(vol), max_modes=full.shape[1] + 4, backend=backend)
     torch.testing.assert_close(wide[:, : full.shape[1]], full)
     assert (wide[:, full.shape[1] :, 0] == 0).all() and (wide[:, full.shape[1] :, 2] == 1).all()
 
@@ -109,9 +117,10 @@ def test_chunking_does_not_change_results(monkeypatch: pytest.MonkeyPatch) -> No
     torch.testing.assert_close(find_modes(vol), whole)
 
 
-def test_count_modes_matches_loop() -> None:
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_count_modes_matches_loop(backend: str) -> None:
     vol = random_volume(1, 48, 3, 4)
-    counts = count_modes(torch.from_numpy(vol))
+    counts = count_modes(torch.from_numpy(vol), backend=backend)
     for y in range(3):
         for x in range(4):
             assert counts[0, y, x] == len(algorithm1(vol[0, :, y, x]))
@@ -138,9 +147,10 @@ def test_bfloat16_matches_loop_in_bfloat16() -> None:
     np.testing.assert_allclose(out.numpy(), ref, atol=2e-5 * 48)
 
 
-def test_output_follows_device_and_float_dtype() -> None:
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_output_follows_device_and_float_dtype(backend: str) -> None:
     vol = torch.from_numpy(random_volume(1, 16, 2, 2)).float()
-    out = find_modes(vol)
+    out = find_modes(vol, backend=backend)
     assert out.dtype == torch.float32 and out.device == vol.device
 
 
@@ -150,30 +160,64 @@ def test_cuda_matches_cpu() -> None:
     torch.testing.assert_close(find_modes(vol.cuda()).cpu(), find_modes(vol), atol=1e-5, rtol=0)
 
 
-def test_empty_image() -> None:
-    out = find_modes(torch.zeros(1, 8, 0, 3), max_modes=2)
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_empty_image(backend: str) -> None:
+    out = find_modes(torch.zeros(1, 8, 0, 3), max_modes=2, backend=backend)
+    assert find_modes(torch.zeros(2, 8, 3, 0), backend=backend).shape == (2, 0, 3, 3, 0)
     assert out.shape == (1, 2, 3, 0, 3)
 
 
+@pytest.mark.parametrize("backend", BACKENDS)
 @given(
     st.lists(st.sampled_from([0.0, 0.001, 0.002, 0.01, 0.05, 0.1, 0.3]), min_size=1, max_size=24),
     st.sampled_from([0.0, 1e-3, 0.01]),
 )
 @settings(max_examples=150, deadline=None)
-def test_property_matches_loop_on_quantised_values(values: list[float], sigma: float) -> None:
+def test_property_matches_loop_on_quantised_values(backend: str, values: list[float], sigma: float) -> None:
     # Few distinct values: many ties, plateaus and exactly-flat edges.
     p = np.array(values, dtype=np.float64).reshape(1, -1, 1, 1)
-    assert_matches(p, atol=1e-10, sigma=sigma)  # float64 prefix-sum rounding
+    assert_matches(p, atol=1e-10, sigma=sigma, backend=backend)  # float64 prefix-sum rounding
 
 
+@pytest.mark.parametrize("backend", BACKENDS)
 @given(st.lists(st.floats(0, 1), min_size=2, max_size=40))
 @settings(max_examples=100, deadline=None)
-def test_property_weights_partition_mass(values: list[float]) -> None:
+def test_property_weights_partition_mass(backend: str, values: list[float]) -> None:
     p = torch.tensor(values, dtype=torch.float64).view(1, -1, 1, 1)
-    out = find_modes(p, eps=0.0, sigma=0.0)
+    out = find_modes(p, eps=0.0, sigma=0.0, backend=backend)
     # With eps = 0 every bin of positive mass is extracted exactly once.
     assert float(out[0, :, 0].sum()) == pytest.approx(float(p.sum()), abs=1e-12)
     assert (out[0, :, 2] >= 0).all()
+
+
+needs_numba = pytest.mark.skipif(not HAVE_NUMBA, reason="numba is not installed")
+
+
+@needs_numba
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("max_modes", [None, 1, 4])
+def test_backends_agree(dtype: torch.dtype, max_modes: int | None) -> None:
+    g = torch.Generator().manual_seed(7)
+    vol = torch.rand(2, 96, 9, 11, generator=g, dtype=dtype)
+    vol = vol * (torch.rand(vol.shape, generator=g, dtype=dtype) < 0.6)  # exact zeros and flats
+    vol = torch.cat([vol, (vol * 16).round() / 16], 0)  # many ties
+    a = find_modes(vol, max_modes=max_modes, backend="torch")
+    b = find_modes(vol, max_modes=max_modes, backend="numba")
+    assert a.shape == b.shape and a.dtype == b.dtype
+    # Same modes (identical emptiness and slots), values to the rounding of the sums.
+    assert torch.equal(a[:, :, 0] > 0, b[:, :, 0] > 0)
+    torch.testing.assert_close(a, b, rtol=0, atol=1e-9 if dtype == torch.float64 else 2e-6)  # prefix-sum rounding
+    assert torch.equal(count_modes(vol, backend="torch"), count_modes(vol, backend="numba"))
+
+
+@needs_numba
+def test_numba_takes_strided_views_and_auto_uses_it() -> None:
+    vol = torch.from_numpy(random_volume(2, 64, 6, 10, noise=0.03))
+    view = vol.permute(0, 1, 3, 2)[:, ::2]  # non-contiguous
+    torch.testing.assert_close(
+        find_modes(view, backend="numba"), find_modes(view.contiguous(), backend="torch"), rtol=0, atol=1e-9
+    )
+    assert torch.equal(find_modes(vol), find_modes(vol, backend="numba"))
 
 
 class TestErrors:
@@ -204,6 +248,15 @@ class TestErrors:
             find_modes(torch.rand(1, 4, 2, 2), max_modes=0)
         with pytest.raises(TypeError, match=re.escape("max_modes: expected an integer, got float 2.5")):
             find_modes(torch.rand(1, 4, 2, 2), max_modes=2.5)
+
+    def test_backend(self) -> None:
+        with pytest.raises(ValueError, match=re.escape("backend: expected one of 'auto', 'torch', 'numba', got 'fast'")):
+            find_modes(torch.rand(1, 4, 2, 2), backend="fast")
+        if HAVE_NUMBA:
+            with pytest.raises(ValueError, match=r'backend: "numba" takes float32/float64 CPU tensors, got torch.float16'):
+                find_modes(torch.rand(1, 4, 2, 2).half(), backend="numba")
+            with pytest.raises(ValueError, match="backend:"):
+                count_modes(torch.rand(1, 4, 2, 2).bfloat16(), backend="numba")
 
     def test_tensor_type(self) -> None:
         with pytest.raises(TypeError, match=re.escape("prob: expected a torch.Tensor, got ndarray")):

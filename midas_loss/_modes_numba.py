@@ -1,0 +1,182 @@
+"""Compiled CPU kernel of Algorithm 1 (private; used by :func:`midas_loss.find_modes`).
+
+The same parallel form as the torch code in :mod:`midas_loss.modes` (see its docstring for
+the proof that it equals the paper's loop), for blocks of :data:`BLOCK` pixels of a row:
+
+1. copy the block's bins into a contiguous buffer;
+2. in passes vectorized across the block's pixels, find for every bin where a left walk from
+   it stops (the start of the ascending run ending there), where a right walk stops (the end
+   of the descending run starting there), and whether it is a peak (``p > eps``, left edge not
+   descending, right edge not ascending);
+3. per pixel, list its peaks with their hills ``[L, R]``; a strict valley shared by two
+   neighbouring hills goes to the peak extracted first (the higher one; on a tie the left one,
+   as ``argmax`` returns the first maximum); order the peaks by value, descending, ties to the
+   smaller bin (a stable sort), and compute ``w``, ``mu`` and ``b`` of the first K intervals by
+   direct float64 sums.
+
+The edge and peak tests run in the input's dtype (``eps`` and ``sigma`` are cast to it, as
+torch casts a Python scalar), so the peaks and hills are bit-for-bit those of the torch code
+and the loop. Parallel over the B * H image rows.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from ._numba import as_array, njit, prange, run
+
+__all__: list[str] = []  # private module
+
+
+@njit(parallel=True)
+def _count_kernel(x, eps, sigma, counts):  # pragma: no cover - compiled
+    nb, nd, nh, nw = x.shape
+    for row in prange(nb * nh):
+        b = row // nh
+        h = row - b * nh
+        for w in range(nw):
+            counts[b, h, w] = 0
+        for m in range(nd):
+            for w in range(nw):
+                v = x[b, m, h, w]
+                peak = v > eps
+                if m > 0:
+                    peak &= not (x[b, m - 1, h, w] - v > sigma)
+                if m < nd - 1:
+                    peak &= not (x[b, m + 1, h, w] - v > sigma)
+                counts[b, h, w] += peak
+
+
+#: Pixels of a row handled together: their bins are copied into a contiguous (D + 2, BLOCK)
+#: buffer (a few tens of KiB, cache resident) so that the flag passes vectorize across pixels.
+BLOCK = 32
+
+
+@njit(parallel=True)
+def _modes_kernel(x, eps, sigma, k, out):  # pragma: no cover - compiled
+    nb, nd, nh, nw = x.shape
+    for row in prange(nb * nh):
+        b = row // nh
+        h = row - b * nh
+        buf = np.empty((nd + 2, BLOCK), x.dtype)
+        lmap = np.empty((nd, BLOCK), np.int32)
+        rmap = np.empty((nd, BLOCK), np.int32)
+        pk = np.empty((nd, BLOCK), np.bool_)
+        start = np.empty(BLOCK, np.int32)
+        top = np.empty(nd, np.int32)
+        lo = np.empty(nd, np.int32)
+        hi = np.empty(nd, np.int32)
+        key = np.empty(nd, x.dtype)
+        order = np.empty(nd, np.int32)
+        pad = -np.inf  # a virtual bin -1 and D: never an edge a walk crosses, never a peak
+        for w0 in range(0, nw, BLOCK):
+            # 1. The block's bins, contiguous and padded (the volume's stride along D is H * W).
+            nj = min(BLOCK, nw - w0)
+            for j in range(nj):
+                buf[0, j] = pad
+                buf[nd + 1, j] = pad
+                start[j] = 0
+            for m in range(nd):
+                for j in range(nj):
+                    buf[m + 1, j] = x[b, m, h, w0 + j]
+            # 2. Vectorized over the block's pixels: where a left walk from each bin stops
+            #    (``lmap``), peak flags, and where a right walk stops (``rmap``).
+            for m in range(nd):
+                for j in range(nj):
+                    v = buf[m + 1, j]
+                    pv = buf[m, j]
+                    nv = buf[m + 2, j]
+                    s = start[j]
+                    s = s if v - pv > sigma else m
+                    start[j] = s
+                    lmap[m, j] = s
+                    pk[m, j] = (v > eps) & (not (pv - v > sigma)) & (not (nv - v > sigma))
+            for j in range(nj):
+                rmap[nd - 1, j] = nd - 1
+            for m in range(nd - 2, -1, -1):
+                for j in range(nj):
+                    r = rmap[m + 1, j]
+                    rmap[m, j] = r if buf[m + 1, j] - buf[m + 2, j] > sigma else m
+            # 3. Per pixel: its peaks in bin order, shared valleys, extraction order, sums.
+            for j in range(nj):
+                n = 0
+                for m in range(nd):
+                    if pk[m, j]:
+                        top[n] = m
+                        lo[n] = lmap[m, j]
+                        hi[n] = rmap[m, j]
+                        key[n] = buf[m + 1, j]
+                        n += 1
+                # A valley shared by neighbouring hills belongs to the peak extracted first.
+                for i in range(1, n):
+                    if hi[i - 1] == lo[i]:
+                        if key[i - 1] >= key[i]:
+                            lo[i] += 1
+                        else:
+                            hi[i - 1] -= 1
+                # Value descending, ties to the smaller bin: a stable insertion sort of the
+                # first min(n, k) places.
+                kept = min(n, k)
+                for i0 in range(n):
+                    v = key[i0]
+                    i = min(i0, kept)
+                    while i > 0 and key[order[i - 1]] < v:
+                        if i < kept:
+                            order[i] = order[i - 1]
+                        i -= 1
+                    if i < kept:
+                        order[i] = i0
+                w = w0 + j
+                for s in range(k):
+                    if s < kept:  # direct float64 sums over the interval
+                        i = order[s]
+                        s0 = 0.0
+                        s1 = 0.0
+                        for d in range(lo[i], hi[i] + 1):
+                            q = np.float64(buf[d + 1, j])
+                            s0 += q
+                            s1 += q * d
+                        mu = s1 / s0
+                        s2 = 0.0
+                        for d in range(lo[i], hi[i] + 1):
+                            s2 += np.float64(buf[d + 1, j]) * abs(d - mu)
+                        out[b, s, 0, h, w] = s0
+                        out[b, s, 1, h, w] = mu
+                        out[b, s, 2, h, w] = s2 / s0
+                    else:
+                        out[b, s, 0, h, w] = 0.0
+                        out[b, s, 1, h, w] = 0.0
+                        out[b, s, 2, h, w] = 1.0
+
+
+def _scalar(value: float, dtype: torch.dtype) -> np.floating:
+    """``value`` in the input's dtype, as torch compares a tensor with a Python scalar."""
+    return np.float32(value) if dtype == torch.float32 else np.float64(value)
+
+
+def count_modes_numba(prob: Tensor, eps: float, sigma: float) -> Tensor:
+    """Per-pixel mode counts (B, H, W), int64, of a float32/float64 CPU volume."""
+    b, _, h, w = prob.shape
+    counts = np.empty((b, h, w), dtype=np.int64)
+    if counts.size:
+        run(_count_kernel, as_array(prob), _scalar(eps, prob.dtype), _scalar(sigma, prob.dtype), counts)
+    return torch.from_numpy(counts)
+
+
+def find_modes_numba(prob: Tensor, eps: float, sigma: float, max_modes: int | None) -> Tensor:
+    """Modes (B, K, 3, H, W) of a float32/float64 CPU volume; K = ``max_modes`` or the largest
+    count over pixels."""
+    b, _, h, w = prob.shape
+    x = as_array(prob)
+    e, s = _scalar(eps, prob.dtype), _scalar(sigma, prob.dtype)
+    if max_modes is None:
+        counts = count_modes_numba(prob, eps, sigma)
+        k = int(counts.max()) if counts.numel() else 0
+    else:
+        k = max_modes
+    out = np.empty((b, k, 3, h, w), dtype=x.dtype)
+    if out.size:
+        run(_modes_kernel, x, e, s, k, out)
+    return torch.from_numpy(out)
