@@ -9,6 +9,7 @@ import torch
 from torch import Tensor, nn
 
 from ._checks import check_choice, check_disparity, check_members, check_number, check_optional_int
+from ._numba import BACKENDS, Backend
 from .clustering import cluster_modes
 from .modes import find_modes
 from .presets import PRESETS, Preset
@@ -40,6 +41,7 @@ def midas_target(
     drop_noise: bool = True,
     preset: Preset = "paper",
     check_values: bool = True,
+    backend: Backend = "auto",
 ) -> Tensor:
     """Build MIDAS target parameters from an ensemble's probability volumes and the label.
 
@@ -68,6 +70,10 @@ def midas_target(
         drop_noise: Drop DBSCAN noise (``False``: the ablation without filtering).
         preset: ``"paper"`` or ``"official"``.
         check_values: Validate that the volumes are finite and non-negative (one sync).
+        backend: ``"auto"`` (compiled CPU kernels for float32/float64 CPU tensors when numba is
+            installed, else the vectorized torch code), ``"torch"`` or ``"numba"``; see
+            :func:`~midas_loss.find_modes`. The paper preset only; results do not depend on it
+            beyond float64 rounding.
 
     Returns:
         Mode parameters (w, mu, b), label cluster in slot 0.
@@ -78,6 +84,7 @@ def midas_target(
         - output: (B, K', 3, H, W)
     """
     check_choice("preset", preset, PRESETS)
+    check_choice("backend", backend, BACKENDS)
     members = check_members("member_probs", member_probs, check_values=check_values)
     b, d, h, w = members[0].shape
     disp = check_disparity("disp", disp, b, h, w)
@@ -96,7 +103,10 @@ def midas_target(
             label_scale=label_scale,
             check_values=False,
         )
-    modes = [find_modes(m, eps=eps, sigma=sigma, max_modes=max_modes, check_values=False) for m in members]
+    modes = [
+        find_modes(m, eps=eps, sigma=sigma, max_modes=max_modes, check_values=False, backend=backend)
+        for m in members
+    ]
     return cluster_modes(
         modes,
         disp,
@@ -124,6 +134,8 @@ class MidasTarget(nn.Module):
         max_clusters: Output slots (``None``: as many as needed).
         drop_noise: Drop DBSCAN noise.
         preset: ``"paper"`` or ``"official"``.
+        backend: ``"auto"``, ``"torch"`` or ``"numba"`` (see :func:`midas_target`); not part
+            of :attr:`hparams`, since it does not change the target.
 
     Shape:
         - member_probs: M x (B, D, H, W) or (M, B, D, H, W)
@@ -151,9 +163,11 @@ class MidasTarget(nn.Module):
         max_clusters: int | None = None,
         drop_noise: bool = True,
         preset: Preset = "paper",
+        backend: Backend = "auto",
     ) -> None:
         super().__init__()
         check_choice("preset", preset, PRESETS)
+        check_choice("backend", backend, BACKENDS)
         check_number("eps", eps, minimum=0.0)
         check_number("sigma", sigma, minimum=0.0)
         check_number("radius", radius, minimum=0.0)
@@ -172,6 +186,7 @@ class MidasTarget(nn.Module):
         self.max_clusters = max_clusters
         self.drop_noise = bool(drop_noise)
         self.preset: Preset = preset
+        self.backend: Backend = backend
 
     @property
     def hparams(self) -> dict[str, Any]:
@@ -195,4 +210,4 @@ class MidasTarget(nn.Module):
     @torch.no_grad()
     def forward(self, member_probs: Sequence[Tensor] | Tensor, disp: Tensor) -> Tensor:
         """See :func:`midas_target`."""
-        return midas_target(member_probs, disp, **self.hparams)
+        return midas_target(member_probs, disp, backend=self.backend, **self.hparams)

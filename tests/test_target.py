@@ -7,6 +7,7 @@ import json
 import numpy as np
 import pytest
 import torch
+from _backends import BACKENDS
 from _reference import algorithm1, cluster_reference
 
 from midas_loss import MidasTarget, midas_target
@@ -40,12 +41,15 @@ def reference_target(members, disp, max_modes, **kw):
     return result
 
 
+@pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("max_modes", [None, 3, 8])
-def test_paper_preset_matches_reference_pipeline(max_modes) -> None:
+def test_paper_preset_matches_reference_pipeline(max_modes, backend: str) -> None:
     members = ensemble(3, 2, 48, 3, 4)
     disp = torch.from_numpy(RNG.uniform(1, 47, (2, 3, 4)))
     disp[1, 2, 3] = float("nan")
-    out = MidasTarget(max_modes=max_modes)(members, disp)
+    target = MidasTarget(max_modes=max_modes, backend=backend)
+    assert "backend" not in target.hparams  # the cache metadata does not depend on it
+    out = target(members, disp)
     ref = reference_target(members, disp, max_modes)
     for (b, y, x), clusters in ref.items():
         got = out[b, :, :, y, x].numpy()
@@ -86,6 +90,12 @@ class TestErrors:
     def test_preset(self) -> None:
         with pytest.raises(ValueError, match="preset: expected one of 'paper', 'official', got 'papers'"):
             MidasTarget(preset="papers")
+
+    def test_backend(self) -> None:
+        with pytest.raises(ValueError, match="backend: expected one of 'auto', 'torch', 'numba', got 'gpu'"):
+            MidasTarget(backend="gpu")
+        with pytest.raises(ValueError, match="backend: expected one of"):
+            midas_target([torch.rand(1, 8, 2, 2)], torch.ones(1, 2, 2), backend="cuda")
 
     def test_members(self) -> None:
         a, b = torch.rand(1, 8, 2, 2), torch.rand(1, 9, 2, 2)
