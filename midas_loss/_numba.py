@@ -9,12 +9,15 @@ the same per-pixel references and against each other.
 
 Kernels are compiled on first use (a few seconds, then cached on disk next to this package)
 and run over rows of pixels with numba's ``prange``, on at most ``torch.get_num_threads()``
-threads. Calls are serialised by a lock: numba's default ``workqueue`` threading layer does
-not allow two parallel kernels at once.
+threads. Fork-safe threading layers are preferred (``tbb``, then ``workqueue``, then ``omp``;
+``NUMBA_THREADING_LAYER`` / ``NUMBA_THREADING_LAYER_PRIORITY`` override), and calls are
+serialised by a lock, since the ``workqueue`` layer does not allow two parallel kernels at
+once.
 """
 
 from __future__ import annotations
 
+import os
 import threading
 from collections.abc import Callable
 from typing import Any, Literal
@@ -36,6 +39,15 @@ try:  # pragma: no cover - depends on the environment
 except ImportError:  # pragma: no cover - depends on the environment
     _numba = None
     HAVE_NUMBA = False
+
+if _numba is not None and not any(
+    k in os.environ for k in ("NUMBA_THREADING_LAYER", "NUMBA_THREADING_LAYER_PRIORITY")
+):
+    # Prefer fork-safe threading layers: after a parallel kernel ran on GNU OpenMP, a forked
+    # child (a DataLoader worker, multiprocessing) that runs one is killed by numba. The lock in
+    # :func:`run` makes the thread-unsafe workqueue layer safe here. Takes effect only if no
+    # parallel numba code has run in this process yet; the environment variables override it.
+    _numba.config.THREADING_LAYER_PRIORITY = ["tbb", "workqueue", "omp"]
 
 _LOCK = threading.Lock()
 

@@ -1,0 +1,71 @@
+"""The compiled-kernel plumbing: backend choice, fork and thread safety, thread count."""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import threading
+
+import pytest
+import torch
+
+from midas_loss import find_modes
+from midas_loss._numba import HAVE_NUMBA, use_numba
+
+pytestmark = pytest.mark.skipif(not HAVE_NUMBA, reason="numba is not installed")
+
+
+def _child(x: torch.Tensor, queue) -> None:  # runs in a forked process
+    queue.put(find_modes(x, backend="numba").numpy())  # plain pickling, no shared memory
+
+
+def test_forked_child_can_run_kernels_after_the_parent() -> None:
+    # With GNU OpenMP as numba's threading layer, numba kills a forked child that runs a
+    # parallel kernel after the parent did (as DataLoader workers would).
+    x = torch.rand(1, 16, 6, 7)
+    expected = find_modes(x, backend="numba")
+    ctx = mp.get_context("fork")
+    queue = ctx.Queue()
+    proc = ctx.Process(target=_child, args=(x, queue))
+    proc.start()
+    got = queue.get(timeout=60)
+    proc.join(60)
+    assert proc.exitcode == 0
+    assert torch.equal(torch.from_numpy(got), expected)
+
+
+def test_concurrent_calls_from_threads_are_serialised_and_correct() -> None:
+    xs = [torch.rand(1, 24, 9, 9, generator=torch.Generator().manual_seed(i)) for i in range(4)]
+    expected = [find_modes(x, backend="torch") for x in xs]
+    results: dict[int, torch.Tensor] = {}
+
+    def work(i: int) -> None:
+        for _ in range(5):
+            results[i] = find_modes(xs[i], backend="numba")
+
+    threads = [threading.Thread(target=work, args=(i,)) for i in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    for i, e in enumerate(expected):
+        torch.testing.assert_close(results[i], e, rtol=0, atol=1e-6)
+
+
+def test_thread_count_follows_torch_and_is_restored() -> None:
+    import numba
+
+    before = numba.get_num_threads()
+    old = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        find_modes(torch.rand(1, 8, 4, 4), backend="numba")
+    finally:
+        torch.set_num_threads(old)
+    assert numba.get_num_threads() == before
+
+
+def test_auto_choice() -> None:
+    f32 = torch.rand(1, 4, 2, 2)
+    assert use_numba("auto", f32) and use_numba("auto", f32.double())
+    assert not use_numba("auto", f32.half()) and not use_numba("torch", f32)
+    assert not use_numba("auto", f32, f32.bfloat16())  # every tensor must fit
