@@ -33,7 +33,10 @@ def test_find_modes(benchmark, volume, size, max_modes):
     benchmark(lambda: find_modes(volume, max_modes=max_modes, check_values=False))
 
 
-def test_cluster_9_members(benchmark, size):
+@pytest.mark.parametrize("backend", ["torch", "numba"])
+def test_cluster_9_members(benchmark, size, backend):
     members, disp = ensemble(9, 1, 192, *SIZES[size])
     modes = torch.cat([find_modes(m, max_modes=8) for m in members], 1)
-    benchmark(lambda: cluster_modes(modes, disp, 192))
+    del members
+    cluster_modes(modes, disp, 192, backend=backend)  # warm-up: numba loads or compiles its kernel
+    benchmark(lambda: cluster_modes(modes, disp, 192, backend=backend))

@@ -51,29 +51,30 @@ def _count_kernel(x, eps, sigma, counts):  # pragma: no cover - compiled
 
 #: Pixels of a row handled together: their bins are copied into a contiguous (D + 2, BLOCK)
 #: buffer (a few tens of KiB, cache resident) so that the flag passes vectorize across pixels.
+#: Passed to the kernel as an argument: compiled in as a constant it ran ~25% slower.
 BLOCK = 32
 
 
 @njit(parallel=True)
-def _modes_kernel(x, eps, sigma, k, out):  # pragma: no cover - compiled
+def _modes_kernel(x, eps, sigma, k, out, block):  # pragma: no cover - compiled
     nb, nd, nh, nw = x.shape
     for row in prange(nb * nh):
         b = row // nh
         h = row - b * nh
-        buf = np.empty((nd + 2, BLOCK), x.dtype)
-        lmap = np.empty((nd, BLOCK), np.int32)
-        rmap = np.empty((nd, BLOCK), np.int32)
-        pk = np.empty((nd, BLOCK), np.bool_)
-        start = np.empty(BLOCK, np.int32)
+        buf = np.empty((nd + 2, block), x.dtype)
+        lmap = np.empty((nd, block), np.int32)
+        rmap = np.empty((nd, block), np.int32)
+        pk = np.empty((nd, block), np.bool_)
+        start = np.empty(block, np.int32)
         top = np.empty(nd, np.int32)
         lo = np.empty(nd, np.int32)
         hi = np.empty(nd, np.int32)
         key = np.empty(nd, x.dtype)
         order = np.empty(nd, np.int32)
         pad = -np.inf  # a virtual bin -1 and D: never an edge a walk crosses, never a peak
-        for w0 in range(0, nw, BLOCK):
+        for w0 in range(0, nw, block):
             # 1. The block's bins, contiguous and padded (the volume's stride along D is H * W).
-            nj = min(BLOCK, nw - w0)
+            nj = min(block, nw - w0)
             for j in range(nj):
                 buf[0, j] = pad
                 buf[nd + 1, j] = pad
@@ -178,5 +179,5 @@ def find_modes_numba(prob: Tensor, eps: float, sigma: float, max_modes: int | No
         k = max_modes
     out = np.empty((b, k, 3, h, w), dtype=x.dtype)
     if out.size:
-        run(_modes_kernel, x, e, s, k, out)
+        run(_modes_kernel, x, e, s, k, out, BLOCK)
     return torch.from_numpy(out)

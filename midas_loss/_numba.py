@@ -74,15 +74,17 @@ prange = range if _numba is None else _numba.prange
 def use_numba(backend: str, *tensors: Tensor) -> bool:
     """Whether a call with ``backend`` on ``tensors`` runs the compiled kernel.
 
-    ``"auto"``: numba is installed and every tensor is a float32/float64 CPU tensor.
-    ``"torch"``: never. ``"numba"``: always, or an error saying why it cannot.
+    ``"auto"``: numba is installed, every tensor is a float32/float64 CPU tensor, and none
+    needs gradients (the kernels' outputs carry none; the torch code's do). ``"torch"``: never.
+    ``"numba"``: always, or an error saying why it cannot.
     """
     check_choice("backend", backend, BACKENDS)
     if backend == "torch":
         return False
     fits = all(t.device.type == "cpu" and t.dtype in KERNEL_DTYPES for t in tensors)
     if backend == "auto":
-        return HAVE_NUMBA and fits
+        grads = torch.is_grad_enabled() and any(t.requires_grad for t in tensors)
+        return HAVE_NUMBA and fits and not grads
     if not HAVE_NUMBA:
         raise ValueError(
             'backend: "numba" needs the numba package (pip install "midas-loss[fast]"); '

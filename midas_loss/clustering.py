@@ -20,7 +20,10 @@ descending total weight (ties: smaller mu first).
 
 Vectorized: sort the points' mu per pixel, count neighbourhoods with ``searchsorted``, find
 cluster starts among the cores with a running maximum, number clusters with a cumulative sum
-and fuse with ``scatter_add``. No per-pixel loops.
+and fuse with ``scatter_add``. No per-pixel loops. On float32/float64 CPU tensors with numba
+installed, ``backend="auto"`` runs a compiled per-pixel kernel instead
+(:mod:`midas_loss._cluster_numba`; 4-7x faster and a tenth of the extra memory on 9 members'
+modes, ``benchmarks/cluster_table.py``), which gives the same result bit for bit.
 
 With ``min_pts <= 2`` (the paper's 2) every point with a neighbour is a core point, so the
 clusters are the runs of sorted points whose consecutive gaps are ``<= radius`` and no
@@ -37,6 +40,8 @@ import torch
 from torch import Tensor
 
 from ._checks import check_disparity, check_number, check_optional_int, check_params
+from ._cluster_numba import cluster_numba
+from ._numba import Backend, use_numba
 from ._scan import pack_order_key, running_max, running_min_reversed, unpack_order_index
 
 __all__ = ["cluster_modes"]
@@ -75,6 +80,7 @@ def cluster_modes(
     label_scale: float = 0.8,
     max_clusters: int | None = None,
     drop_noise: bool = True,
+    backend: Backend = "auto",
 ) -> Tensor:
     """Cluster the ensemble's modes together with the label point and fuse each cluster.
 
@@ -93,6 +99,11 @@ def cluster_modes(
             needs.
         drop_noise: Drop DBSCAN noise (the paper's biased-knowledge filtering). ``False``
             keeps every noise point as a cluster of its own (the ablation without filtering).
+        backend: ``"torch"``: the vectorized tensor code (any device and dtype). ``"numba"``:
+            the compiled CPU kernel (float32/float64 CPU tensors; needs numba, ``pip install
+            "midas-loss[fast]"``), same result bit for bit, several times faster and without
+            the torch code's large temporaries; it does not track gradients. ``"auto"``:
+            ``"numba"`` where it applies, else ``"torch"``.
 
     Returns:
         Fused parameters (w, mu, b), label cluster in slot 0, unused slots (0, 0, 1); dtype
@@ -116,6 +127,18 @@ def cluster_modes(
         raise ValueError(f"disp: expected device {pts.device} (that of modes), got {disp.device}")
 
     dt = torch.promote_types(pts.dtype, torch.float32)
+    if use_numba(backend, pts, disp):
+        return cluster_numba(
+            pts.to(dt),
+            disp.to(dt),
+            num_bins,
+            radius=radius,
+            min_pts=min_pts,
+            label_weight=label_weight,
+            label_scale=label_scale,
+            max_clusters=max_clusters,
+            drop_noise=drop_noise,
+        )
     rows = max(1, CHUNK_POINTS // max(1, b_ * (n + 1) * w))
     parts = [
         _cluster_rows(

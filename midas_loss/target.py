@@ -71,9 +71,9 @@ def midas_target(
         preset: ``"paper"`` or ``"official"``.
         check_values: Validate that the volumes are finite and non-negative (one sync).
         backend: ``"auto"`` (compiled CPU kernels for float32/float64 CPU tensors when numba is
-            installed, else the vectorized torch code), ``"torch"`` or ``"numba"``; see
-            :func:`~midas_loss.find_modes`. The paper preset only; results do not depend on it
-            beyond float64 rounding.
+            installed, else the vectorized torch code), ``"torch"`` or ``"numba"``, for
+            :func:`~midas_loss.find_modes` and :func:`~midas_loss.cluster_modes`. The paper
+            preset only; results do not depend on it beyond float64 rounding.
 
     Returns:
         Mode parameters (w, mu, b), label cluster in slot 0.
@@ -117,6 +117,7 @@ def midas_target(
         label_scale=label_scale,
         max_clusters=max_clusters,
         drop_noise=drop_noise,
+        backend=backend,
     )
 
 

@@ -69,3 +69,8 @@ def test_auto_choice() -> None:
     assert use_numba("auto", f32) and use_numba("auto", f32.double())
     assert not use_numba("auto", f32.half()) and not use_numba("torch", f32)
     assert not use_numba("auto", f32, f32.bfloat16())  # every tensor must fit
+    leaf = f32.clone().requires_grad_()
+    assert not use_numba("auto", leaf)  # the kernels' outputs carry no gradient
+    with torch.no_grad():
+        assert use_numba("auto", leaf)
+    assert use_numba("numba", leaf)

@@ -1,0 +1,359 @@
+"""Compiled CPU kernel for :func:`midas_loss.cluster_modes` (private; needs numba).
+
+Same result as the vectorized torch code in :mod:`midas_loss.clustering`, bit for bit: the
+same neighbourhood tests in the compute dtype, the same stable order of the points (mu, then
+point index), the cluster sums accumulated in sorted-point order as ``scatter_add`` does, and the
+clusters ranked by their total weight rounded to float32 (ties: the cluster lying lower in mu).
+
+Per pixel the valid points (~73 for 9 members x 8 modes) are gathered into a small scratch
+array and sorted by mu (a counting sort into buckets of mu over [0, num_bins), then an
+insertion sort within the buckets), then a few linear passes find the core points, the
+clusters, the border points' clusters and the sums. Rows of pixels (B * H) run in parallel;
+each row allocates its scratch once and writes its output planes as whole rows.
+
+When ``max_clusters`` is not given, the number of output slots K' is the largest cluster count
+of any pixel, known only after clustering: the first pass writes at most ``FIRST_SLOTS`` slots
+and every pixel's count, and only the pixels with more clusters than that are clustered again
+with all K' slots (a few dozen per 128 x 256 image for 9 members x 8 modes of noisy volumes,
+where K' is about 20), so the extra memory stays at ``FIRST_SLOTS`` slots plus the output.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from ._numba import as_array, njit, prange, run
+
+__all__: list[str] = []  # private module
+
+#: Slots written by the first pass when ``max_clusters`` is None (see the module docstring).
+FIRST_SLOTS = 16
+
+
+@njit()
+def _bucket(mu, scale, n_buckets):  # pragma: no cover - compiled
+    """Bucket ``clamp(floor(mu * scale), 0, n_buckets - 1)``: monotone in mu."""
+    t = np.float64(mu) * scale
+    if t >= n_buckets - 1:
+        return n_buckets - 1
+    if t > 0:
+        return int(t)
+    return 0
+
+
+@njit()
+def _sort_points(mu, bucket, n, start, n_buckets, s, sp):  # pragma: no cover - compiled
+    """Stable sort of ``mu[:n]`` into ``s``, with each sorted point's position in ``sp``.
+
+    ``bucket`` holds each point's :func:`_bucket` and ``start[c + 1]`` the size of bucket c.
+    A counting sort by bucket (stable, and the bucket is monotone in mu), then an insertion
+    sort that only reorders within buckets: about 3x faster than a plain insertion sort of 73
+    points.
+    """
+    for c in range(n_buckets):
+        start[c + 1] += start[c]
+    for i in range(n):
+        pos = start[bucket[i]]
+        start[bucket[i]] = pos + 1
+        s[pos] = mu[i]
+        sp[pos] = i
+    for i in range(1, n):
+        v = s[i]
+        vi = sp[i]
+        j = i
+        while j > 0 and s[j - 1] > v:
+            s[j] = s[j - 1]
+            sp[j] = sp[j - 1]
+            j -= 1
+        s[j] = v
+        sp[j] = vi
+
+
+@njit()
+def _chain_clusters(s, sp, n, radius, min_pts, drop_noise, gw, gb, cnt, tw, tmu, tb):  # pragma: no cover
+    """``min_pts <= 2``: clusters are the runs of sorted points with gaps <= radius (every
+    point with a neighbour is a core point, there are no border points), so each cluster is
+    contiguous in sorted order and is summed in registers. Returns (number of clusters, the
+    label point's cluster)."""
+    nc = 0
+    label_c = 0
+    size = 0
+    acc_w = s[0] - s[0]  # a zero of the compute dtype (sums stay in that dtype)
+    acc_mu = acc_w
+    acc_b = acc_w
+    for i in range(n):
+        joins = i > 0 and s[i] - s[i - 1] <= radius
+        pos = sp[i]
+        if min_pts <= 1 or joins or (i + 1 < n and s[i + 1] - s[i] <= radius):
+            opens = not joins  # a core point more than radius above the previous point
+        elif pos == n - 1 or not drop_noise:
+            opens = True  # the label point or kept noise: a cluster of its own
+        else:
+            continue  # noise
+        if opens:
+            if nc > 0:
+                cnt[nc - 1] = size
+                tw[nc - 1] = acc_w
+                tmu[nc - 1] = acc_mu
+                tb[nc - 1] = acc_b
+            nc += 1
+            size = 1
+            acc_w = gw[pos]
+            acc_mu = s[i]
+            acc_b = gb[pos]
+        else:
+            size += 1
+            acc_w += gw[pos]
+            acc_mu += s[i]
+            acc_b += gb[pos]
+        if pos == n - 1:
+            label_c = nc - 1
+    if nc > 0:
+        cnt[nc - 1] = size
+        tw[nc - 1] = acc_w
+        tmu[nc - 1] = acc_mu
+        tb[nc - 1] = acc_b
+    return nc, label_c
+
+
+@njit()
+def _dbscan_clusters(
+    s, sp, n, radius, min_pts, drop_noise, gw, gb, cnt, tw, tmu, tb, kind, cid, right, has_left, seed
+):  # pragma: no cover - compiled
+    """``min_pts > 2``: DBSCAN with border points on the sorted points, following the torch
+    code's tests step by step; returns what :func:`_chain_clusters` returns. ``kind``, ``cid``,
+    ``right``, ``has_left``, ``seed`` are scratch."""
+    # Core points: at least min_pts points within [s - radius, s + radius] (both ends rounded
+    # in the compute dtype, as the torch code's searchsorted does).
+    lo = 0
+    hi = 0
+    for i in range(n):
+        low = s[i] - radius
+        high = s[i] + radius
+        while s[lo] < low:
+            lo += 1
+        while hi < n and s[hi] <= high:
+            hi += 1
+        kind[i] = 1 if hi - lo >= min_pts else 0  # 0 noise, 1 core, 2 border, 3 singleton
+    # Clusters of the cores: a cluster starts at a core more than radius above the previous
+    # core. Non-core points note the cluster of the previous core and whether it is in reach.
+    nc = 0
+    have_prev = False
+    prev = s[0]
+    for i in range(n):
+        if kind[i] == 1:
+            if not have_prev or s[i] - prev > radius:
+                seed[nc] = sp[i]
+                nc += 1
+            elif sp[i] < seed[nc - 1]:
+                seed[nc - 1] = sp[i]
+            cid[i] = nc - 1
+            have_prev = True
+            prev = s[i]
+        else:
+            has_left[i] = have_prev and s[i] - prev <= radius
+            cid[i] = nc - 1
+            right[i] = -1
+    # Non-core points within reach of the next core on the right.
+    have_next = False
+    nxt = s[0]
+    nxt_id = 0
+    for i in range(n - 1, -1, -1):
+        if kind[i] == 1:
+            have_next = True
+            nxt = s[i]
+            nxt_id = cid[i]
+        elif have_next and nxt - s[i] <= radius:
+            right[i] = nxt_id
+    # Border points join the reachable cluster whose first core in point order comes first
+    # (scikit-learn's expansion order); singletons open clusters and shift the later ones.
+    shift = 0
+    for i in range(n):
+        if kind[i] == 1:
+            cid[i] += shift
+            continue
+        near_right = right[i] >= 0
+        if has_left[i] or near_right:
+            kind[i] = 2
+            if near_right and (not has_left[i] or seed[right[i]] < seed[cid[i]]):
+                cid[i] = right[i] + shift
+            else:
+                cid[i] += shift
+        elif sp[i] == n - 1 or not drop_noise:
+            kind[i] = 3
+            shift += 1
+            cid[i] += shift
+    nc += shift
+    # Sums in sorted order.
+    for c in range(nc):
+        cnt[c] = 0
+        tw[c] = 0
+        tmu[c] = 0
+        tb[c] = 0
+    label_c = 0
+    for i in range(n):
+        if kind[i] == 0:
+            continue
+        c = cid[i]
+        pos = sp[i]
+        if pos == n - 1:
+            label_c = c
+        cnt[c] += 1
+        tw[c] += gw[pos]
+        tmu[c] += s[i]
+        tb[c] += gb[pos]
+    return nc, label_c
+
+
+@njit(parallel=True)
+def _cluster_kernel(
+    pts, label, num_bins, radius, min_pts, label_weight, label_scale, drop_noise, redo_above, out, counts
+):  # pragma: no cover - compiled (numba does not report coverage)
+    """Cluster every pixel of ``pts`` (B, N, 3, H, W) with labels ``label`` (B, H, W).
+
+    Writes the first ``out.shape[1]`` ranked clusters into ``out``, empty slots (0, 0, 1)
+    after them. ``redo_above < 0``: every pixel, and its cluster count goes to ``counts``;
+    otherwise only the pixels whose ``counts`` exceed ``redo_above`` (``counts`` is read).
+    """
+    n_batch, n_pts, _, height, width = pts.shape
+    k_out = out.shape[1]
+    p = n_pts + 1
+    n_buckets = 2 * p  # buckets of the sort, over [0, num_bins)
+    scale = n_buckets / np.float64(num_bins)
+    for row in prange(n_batch * height):
+        b = row // height
+        y = row - b * height
+        gw = np.empty(p, dtype=pts.dtype)  # the pixel's valid points in point order
+        gmu = np.empty(p, dtype=pts.dtype)
+        gb = np.empty(p, dtype=pts.dtype)
+        bucket = np.empty(p, dtype=np.int32)
+        start = np.empty(n_buckets + 1, dtype=np.int32)
+        s = np.empty(p, dtype=pts.dtype)  # sorted mu
+        sp = np.empty(p, dtype=np.int32)  # position in the gathered points of each sorted point
+        kind = np.empty(p, dtype=np.int8)
+        cid = np.empty(p, dtype=np.int64)
+        right = np.empty(p, dtype=np.int64)
+        has_left = np.empty(p, dtype=np.bool_)
+        seed = np.empty(p, dtype=np.int64)
+        cnt = np.empty(p, dtype=pts.dtype)  # per cluster: size and sums of w, mu, b
+        tw = np.empty(p, dtype=pts.dtype)
+        tmu = np.empty(p, dtype=pts.dtype)
+        tb = np.empty(p, dtype=pts.dtype)
+        key = np.empty(p, dtype=np.float32)
+        order = np.empty(p, dtype=np.int64)
+        res = np.empty((k_out, 3, width), dtype=pts.dtype)  # the row's output
+        for x in range(width):
+            if redo_above >= 0 and counts[b, y, x] <= redo_above:
+                continue
+            lab = label[b, y, x]
+            nc = 0
+            label_c = 0
+            if np.isfinite(lab) and lab >= 0 and lab < num_bins:
+                for c in range(n_buckets + 1):
+                    start[c] = 0
+                n = 0
+                for k in range(n_pts):
+                    wk = pts[b, k, 0, y, x]
+                    mk = pts[b, k, 1, y, x]
+                    if wk > 0 and np.isfinite(mk):
+                        gw[n] = wk
+                        gmu[n] = mk
+                        gb[n] = pts[b, k, 2, y, x]
+                        c = _bucket(mk, scale, n_buckets)
+                        bucket[n] = c
+                        start[c + 1] += 1
+                        n += 1
+                gw[n] = label_weight  # the label point comes last
+                gmu[n] = lab
+                gb[n] = label_scale
+                c = _bucket(lab, scale, n_buckets)
+                bucket[n] = c
+                start[c + 1] += 1
+                n += 1
+                _sort_points(gmu, bucket, n, start, n_buckets, s, sp)
+                if min_pts <= 2:
+                    nc, label_c = _chain_clusters(s, sp, n, radius, min_pts, drop_noise, gw, gb, cnt, tw, tmu, tb)
+                else:
+                    nc, label_c = _dbscan_clusters(
+                        s, sp, n, radius, min_pts, drop_noise, gw, gb, cnt, tw, tmu, tb,
+                        kind, cid, right, has_left, seed,
+                    )
+                # Rank: the label cluster first, then by total weight rounded to float32,
+                # ties to the cluster lower in mu (stable insertion).
+                for c in range(nc):
+                    key[c] = np.float32(np.inf) if c == label_c else np.float32(tw[c])
+                    j = c
+                    while j > 0 and key[order[j - 1]] < key[c]:
+                        order[j] = order[j - 1]
+                        j -= 1
+                    order[j] = c
+            if redo_above < 0:
+                counts[b, y, x] = nc
+            for j in range(k_out):
+                if j < nc:
+                    c = order[j]
+                    res[j, 0, x] = tw[c] / cnt[c]
+                    res[j, 1, x] = lab if c == label_c else tmu[c] / cnt[c]
+                    res[j, 2, x] = tb[c] / cnt[c]
+                else:
+                    res[j, 0, x] = 0
+                    res[j, 1, x] = 0
+                    res[j, 2, x] = 1
+                if redo_above >= 0:  # only some pixels: write them directly
+                    for ch in range(3):
+                        out[b, j, ch, y, x] = res[j, ch, x]
+        if redo_above < 0:
+            # Whole rows at once: writing the K' * 3 output planes pixel by pixel is ~2x slower.
+            for j in range(k_out):
+                for ch in range(3):
+                    out[b, j, ch, y, :] = res[j, ch, :]
+
+
+def cluster_numba(
+    pts: Tensor,
+    label: Tensor,
+    num_bins: int,
+    *,
+    radius: float,
+    min_pts: int,
+    label_weight: float,
+    label_scale: float,
+    max_clusters: int | None,
+    drop_noise: bool,
+) -> Tensor:
+    """:func:`midas_loss.cluster_modes` with the compiled kernel on validated CPU inputs.
+
+    ``pts`` and ``label`` must be float32 or float64 CPU tensors; they are converted to the
+    compute dtype (that of ``pts``) and made contiguous here, so the kernel is compiled once per
+    dtype.
+
+    Shape:
+        - pts: (B, N, 3, H, W)
+        - label: (B, H, W)
+        - output: (B, K', 3, H, W), K' = ``max_clusters`` or the largest cluster count.
+    """
+    dt = pts.dtype
+    b_, n, _, h, w = pts.shape
+    np_dt = np.float32 if dt == torch.float32 else np.float64
+    pts_a = as_array(pts.contiguous())
+    label_a = as_array(label.to(dt).contiguous())
+    slots = max_clusters if max_clusters is not None else min(FIRST_SLOTS, n + 1)
+    counts = np.zeros((b_, h, w), dtype=np.int64)
+    out = torch.empty(b_, slots, 3, h, w, dtype=dt)
+    scalars = (np_dt(num_bins), np_dt(radius), int(min_pts), np_dt(label_weight), np_dt(label_scale), bool(drop_noise))
+    run(_cluster_kernel, pts_a, label_a, *scalars, -1, as_array(out), counts)
+    if max_clusters is not None:
+        return out
+    k_out = int(counts.max()) if counts.size else 0
+    if k_out <= slots:
+        return out if k_out == slots else out[:, :k_out].clone()
+    # Some pixels have more clusters than the first pass kept: cluster them again.
+    full = torch.empty(b_, k_out, 3, h, w, dtype=dt)
+    full[:, :slots] = out
+    del out
+    full[:, slots:, :2] = 0
+    full[:, slots:, 2] = 1
+    run(_cluster_kernel, pts_a, label_a, *scalars, slots, as_array(full), counts)
+    return full
