@@ -7,8 +7,8 @@ the proof that it equals the paper's loop), for blocks of :data:`BLOCK` pixels o
 2. in passes vectorized across the block's pixels, find for every bin where a left walk from
    it stops (the start of the ascending run ending there), where a right walk stops (the end
    of the descending run starting there), and whether it is a peak (``p > eps``, left edge not
-   descending, right edge not ascending);
-3. per pixel, list its peaks with their hills ``[L, R]``; a strict valley shared by two
+   descending, right edge not ascending; kept as 64-bit sets);
+3. per pixel, list its peaks (the set bits) with their hills ``[L, R]``; a strict valley shared by two
    neighbouring hills goes to the peak extracted first (the higher one; on a tie the left one,
    as ``argmax`` returns the first maximum); order the peaks by value, descending, ties to the
    smaller bin (a stable sort), and compute ``w``, ``mu`` and ``b`` of the first K intervals by
@@ -54,37 +54,52 @@ def _count_kernel(x, eps, sigma, counts):  # pragma: no cover - compiled
 #: Passed to the kernel as an argument: compiled in as a constant it ran ~25% slower.
 BLOCK = 32
 
+# Trailing-zero count of an isolated 64-bit bit by a de Bruijn multiplication.
+_DE_BRUIJN = 0x03F79D71B4CB0A89
+_DE_BRUIJN_TABLE = np.zeros(64, np.int64)
+for _i in range(64):
+    _DE_BRUIJN_TABLE[((_DE_BRUIJN << _i) % (1 << 64)) >> 58] = _i
+
 
 @njit(parallel=True)
-def _modes_kernel(x, eps, sigma, k, out, block):  # pragma: no cover - compiled
+def _modes_kernel(x, eps, sigma, k, out, block, table):  # pragma: no cover - compiled
     nb, nd, nh, nw = x.shape
+    nq = (nd + 63) // 64  # 64-bit words of peak flags per pixel
+    magic = np.uint64(_DE_BRUIJN)
     for row in prange(nb * nh):
         b = row // nh
         h = row - b * nh
         buf = np.empty((nd + 2, block), x.dtype)
         lmap = np.empty((nd, block), np.int32)
         rmap = np.empty((nd, block), np.int32)
-        pk = np.empty((nd, block), np.bool_)
+        bits = np.empty((nq, block), np.uint64)
         start = np.empty(block, np.int32)
         top = np.empty(nd, np.int32)
         lo = np.empty(nd, np.int32)
         hi = np.empty(nd, np.int32)
         key = np.empty(nd, x.dtype)
         order = np.empty(nd, np.int32)
-        pad = -np.inf  # a virtual bin -1 and D: never an edge a walk crosses, never a peak
+        res = np.empty((k, 3, block), out.dtype)
+        pad = -np.inf  # virtual bins -1 and D: never an edge a walk crosses, never a peak
+        one = np.uint64(1)
         for w0 in range(0, nw, block):
-            # 1. The block's bins, contiguous and padded (the volume's stride along D is H * W).
             nj = min(block, nw - w0)
+            # 1. The block's bins, contiguous and padded (the volume's stride along D is H * W).
             for j in range(nj):
                 buf[0, j] = pad
                 buf[nd + 1, j] = pad
                 start[j] = 0
+            for q in range(nq):
+                for j in range(nj):
+                    bits[q, j] = 0
             for m in range(nd):
                 for j in range(nj):
                     buf[m + 1, j] = x[b, m, h, w0 + j]
             # 2. Vectorized over the block's pixels: where a left walk from each bin stops
-            #    (``lmap``), peak flags, and where a right walk stops (``rmap``).
+            #    (``lmap``), peak flags as bit sets, and where a right walk stops (``rmap``).
             for m in range(nd):
+                q = m >> 6
+                sh = np.uint64(m & 63)
                 for j in range(nj):
                     v = buf[m + 1, j]
                     pv = buf[m, j]
@@ -93,23 +108,29 @@ def _modes_kernel(x, eps, sigma, k, out, block):  # pragma: no cover - compiled
                     s = s if v - pv > sigma else m
                     start[j] = s
                     lmap[m, j] = s
-                    pk[m, j] = (v > eps) & (not (pv - v > sigma)) & (not (nv - v > sigma))
+                    pk = (v > eps) & (not (pv - v > sigma)) & (not (nv - v > sigma))
+                    bits[q, j] |= np.uint64(pk) << sh
             for j in range(nj):
                 rmap[nd - 1, j] = nd - 1
             for m in range(nd - 2, -1, -1):
                 for j in range(nj):
                     r = rmap[m + 1, j]
                     rmap[m, j] = r if buf[m + 1, j] - buf[m + 2, j] > sigma else m
-            # 3. Per pixel: its peaks in bin order, shared valleys, extraction order, sums.
+            # 3. Per pixel: its peaks in bin order (set bits, lowest first), shared valleys,
+            #    extraction order, interval sums.
             for j in range(nj):
                 n = 0
-                for m in range(nd):
-                    if pk[m, j]:
+                for q in range(nq):
+                    word = bits[q, j]
+                    while word != 0:
+                        t = word & (~word + one)  # lowest set bit
+                        m = q * 64 + table[(t * magic) >> np.uint64(58)]
                         top[n] = m
                         lo[n] = lmap[m, j]
                         hi[n] = rmap[m, j]
                         key[n] = buf[m + 1, j]
                         n += 1
+                        word ^= t
                 # A valley shared by neighbouring hills belongs to the peak extracted first.
                 for i in range(1, n):
                     if hi[i - 1] == lo[i]:
@@ -117,39 +138,53 @@ def _modes_kernel(x, eps, sigma, k, out, block):  # pragma: no cover - compiled
                             lo[i] += 1
                         else:
                             hi[i - 1] -= 1
-                # Value descending, ties to the smaller bin: a stable insertion sort of the
-                # first min(n, k) places.
+                # Value descending, ties to the smaller bin: ranks by counting (branch-free) for
+                # few peaks, a stable insertion sort of the first min(n, k) places for many.
                 kept = min(n, k)
-                for i0 in range(n):
-                    v = key[i0]
-                    i = min(i0, kept)
-                    while i > 0 and key[order[i - 1]] < v:
+                if n <= 32:
+                    for i in range(n):
+                        ki = key[i]
+                        r = 0
+                        for i2 in range(n):
+                            kj = key[i2]
+                            r += (kj > ki) | ((kj == ki) & (i2 < i))
+                        if r < kept:
+                            order[r] = i
+                else:
+                    for i0 in range(n):
+                        v = key[i0]
+                        i = min(i0, kept)
+                        while i > 0 and key[order[i - 1]] < v:
+                            if i < kept:
+                                order[i] = order[i - 1]
+                            i -= 1
                         if i < kept:
-                            order[i] = order[i - 1]
-                        i -= 1
-                    if i < kept:
-                        order[i] = i0
-                w = w0 + j
+                            order[i] = i0
                 for s in range(k):
                     if s < kept:  # direct float64 sums over the interval
                         i = order[s]
                         s0 = 0.0
                         s1 = 0.0
                         for d in range(lo[i], hi[i] + 1):
-                            q = np.float64(buf[d + 1, j])
-                            s0 += q
-                            s1 += q * d
+                            qv = np.float64(buf[d + 1, j])
+                            s0 += qv
+                            s1 += qv * d
                         mu = s1 / s0
                         s2 = 0.0
                         for d in range(lo[i], hi[i] + 1):
                             s2 += np.float64(buf[d + 1, j]) * abs(d - mu)
-                        out[b, s, 0, h, w] = s0
-                        out[b, s, 1, h, w] = mu
-                        out[b, s, 2, h, w] = s2 / s0
+                        res[s, 0, j] = s0
+                        res[s, 1, j] = mu
+                        res[s, 2, j] = s2 / s0
                     else:
-                        out[b, s, 0, h, w] = 0.0
-                        out[b, s, 1, h, w] = 0.0
-                        out[b, s, 2, h, w] = 1.0
+                        res[s, 0, j] = 0.0
+                        res[s, 1, j] = 0.0
+                        res[s, 2, j] = 1.0
+            # 4. The block's results, a contiguous run of each output plane.
+            for s in range(k):
+                for c in range(3):
+                    for j in range(nj):
+                        out[b, s, c, h, w0 + j] = res[s, c, j]
 
 
 def _scalar(value: float, dtype: torch.dtype) -> np.floating:
@@ -179,5 +214,5 @@ def find_modes_numba(prob: Tensor, eps: float, sigma: float, max_modes: int | No
         k = max_modes
     out = np.empty((b, k, 3, h, w), dtype=x.dtype)
     if out.size:
-        run(_modes_kernel, x, e, s, k, out, BLOCK)
+        run(_modes_kernel, x, e, s, k, out, BLOCK, _DE_BRUIJN_TABLE)
     return torch.from_numpy(out)

@@ -210,6 +210,19 @@ def test_backends_agree(dtype: torch.dtype, max_modes: int | None) -> None:
     assert torch.equal(count_modes(vol, backend="torch"), count_modes(vol, backend="numba"))
 
 
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_many_peaks_and_peaks_past_64_bins(backend: str) -> None:
+    # A sawtooth with random (and tied) heights: ~D/2 peaks per pixel, more than 32 (the
+    # kernel's counting-rank limit) and spread over several 64-bin words.
+    rng = np.random.default_rng(5)
+    d = 150
+    vol = np.zeros((1, d, 2, 3))
+    vol[:, ::2] = rng.choice([0.01, 0.02, 0.05, 0.1], size=(1, (d + 1) // 2, 2, 3))
+    vol[:, 1::2] = 0.001 * rng.integers(0, 3, size=(1, d // 2, 2, 3))
+    assert_matches(vol, atol=1e-10, backend=backend)
+    assert_matches(vol, atol=1e-10, backend=backend, max_modes=40)
+
+
 @needs_numba
 def test_numba_takes_strided_views_and_auto_uses_it() -> None:
     vol = torch.from_numpy(random_volume(2, 64, 6, 10, noise=0.03))
