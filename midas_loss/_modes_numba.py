@@ -25,7 +25,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ._numba import as_array, njit, prange, run
+from ._jit import njit, prange
+from ._numba import as_array, run
 
 __all__: list[str] = []  # private module
 

@@ -17,6 +17,7 @@ once.
 
 from __future__ import annotations
 
+import importlib.util
 import os
 import threading
 from collections.abc import Callable
@@ -32,43 +33,34 @@ __all__: list[str] = []  # private module
 Backend = Literal["auto", "torch", "numba"]
 BACKENDS: tuple[str, ...] = ("auto", "torch", "numba")
 
-try:  # pragma: no cover - depends on the environment
-    import numba as _numba
-
-    HAVE_NUMBA = True
-except ImportError:  # pragma: no cover - depends on the environment
-    _numba = None
-    HAVE_NUMBA = False
-
-if _numba is not None and not any(
-    k in os.environ for k in ("NUMBA_THREADING_LAYER", "NUMBA_THREADING_LAYER_PRIORITY")
-):
-    # Prefer fork-safe threading layers: after a parallel kernel ran on GNU OpenMP, a forked
-    # child (a DataLoader worker, multiprocessing) that runs one is killed by numba. The lock in
-    # :func:`run` makes the thread-unsafe workqueue layer safe here. Takes effect only if no
-    # parallel numba code has run in this process yet; the environment variables override it.
-    _numba.config.THREADING_LAYER_PRIORITY = ["tbb", "workqueue", "omp"]
+#: Whether numba is installed (found without importing it: ``import midas_loss`` stays light).
+HAVE_NUMBA = importlib.util.find_spec("numba") is not None
 
 _LOCK = threading.Lock()
+_LOADED: dict[str, Any] = {}
 
 #: dtypes the compiled kernels take (half precision goes through the torch code).
 KERNEL_DTYPES = (torch.float32, torch.float64)
 
 
-def njit(**options: Any) -> Callable[[Callable[..., Any]], Callable[..., Any]]:
-    """``numba.njit(cache=True, nogil=True, **options)``; without numba, the function as is
-    (it is then never called: :func:`use_numba` answers False)."""
-
-    def wrap(fn: Callable[..., Any]) -> Callable[..., Any]:
-        if _numba is None:  # pragma: no cover - depends on the environment
-            return fn
-        return _numba.njit(cache=True, nogil=True, **options)(fn)
-
-    return wrap
-
-
-#: ``numba.prange`` inside compiled kernels (plain ``range`` without numba).
-prange = range if _numba is None else _numba.prange
+def numba_module() -> Any:
+    """numba, imported and configured on first use; ``None`` if it is missing or broken (the
+    import error is kept for the message of ``backend="numba"``)."""
+    if "module" not in _LOADED:
+        try:
+            import numba
+        except Exception as exc:  # pragma: no cover - depends on the environment
+            _LOADED["module"], _LOADED["error"] = None, exc
+        else:
+            if not any(k in os.environ for k in ("NUMBA_THREADING_LAYER", "NUMBA_THREADING_LAYER_PRIORITY")):
+                # Prefer fork-safe threading layers: after a parallel kernel ran on GNU OpenMP,
+                # a forked child (a DataLoader worker, multiprocessing) that runs one is killed
+                # by numba. The lock in :func:`run` makes the thread-unsafe workqueue layer safe
+                # here. Takes effect only if no parallel numba code has run in this process yet;
+                # the environment variables override it.
+                numba.config.THREADING_LAYER_PRIORITY = ["tbb", "workqueue", "omp"]
+            _LOADED["module"] = numba
+    return _LOADED["module"]
 
 
 def use_numba(backend: str, *tensors: Tensor) -> bool:
@@ -84,10 +76,11 @@ def use_numba(backend: str, *tensors: Tensor) -> bool:
     fits = all(t.device.type == "cpu" and t.dtype in KERNEL_DTYPES for t in tensors)
     if backend == "auto":
         grads = torch.is_grad_enabled() and any(t.requires_grad for t in tensors)
-        return HAVE_NUMBA and fits and not grads
-    if not HAVE_NUMBA:
+        return fits and not grads and HAVE_NUMBA and numba_module() is not None
+    if not HAVE_NUMBA or numba_module() is None:
+        why = f" ({_LOADED['error']!r})" if _LOADED.get("error") is not None else ""
         raise ValueError(
-            'backend: "numba" needs the numba package (pip install "midas-loss[fast]"); '
+            f'backend: "numba" needs the numba package (pip install "midas-loss[fast]"){why}; '
             'use backend="torch" or "auto"'
         )
     for t in tensors:
@@ -107,12 +100,12 @@ def as_array(t: Tensor) -> Any:
 def run(kernel: Callable[..., Any], *args: Any) -> Any:
     """Call a parallel kernel on at most ``torch.get_num_threads()`` threads, one call at a
     time."""
-    assert _numba is not None  # guarded by use_numba
+    numba = numba_module()
     with _LOCK:
-        threads = max(1, min(torch.get_num_threads(), _numba.config.NUMBA_NUM_THREADS))
-        previous = _numba.get_num_threads()
-        _numba.set_num_threads(threads)
+        threads = max(1, min(torch.get_num_threads(), numba.config.NUMBA_NUM_THREADS))
+        previous = numba.get_num_threads()
+        numba.set_num_threads(threads)
         try:
             return kernel(*args)
         finally:
-            _numba.set_num_threads(previous)
+            numba.set_num_threads(previous)

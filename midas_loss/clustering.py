@@ -40,7 +40,6 @@ import torch
 from torch import Tensor
 
 from ._checks import check_disparity, check_number, check_optional_int, check_params
-from ._cluster_numba import cluster_numba
 from ._numba import Backend, use_numba
 from ._scan import pack_order_key, running_max, running_min_reversed, unpack_order_index
 
@@ -128,6 +127,8 @@ def cluster_modes(
 
     dt = torch.promote_types(pts.dtype, torch.float32)
     if use_numba(backend, pts, disp):
+        from ._cluster_numba import cluster_numba
+
         return cluster_numba(
             pts.to(dt),
             disp.to(dt),

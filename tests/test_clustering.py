@@ -289,7 +289,7 @@ def test_no_valid_label_gives_no_slots(backend: str) -> None:
 def test_numba_backend_is_the_auto_choice_on_cpu(monkeypatch: pytest.MonkeyPatch) -> None:
     calls = []
     real = cluster_numba_mod.cluster_numba
-    monkeypatch.setattr("midas_loss.clustering.cluster_numba", lambda *a, **k: calls.append(1) or real(*a, **k))
+    monkeypatch.setattr(cluster_numba_mod, "cluster_numba", lambda *a, **k: calls.append(1) or real(*a, **k))
     m = torch.from_numpy(random_modes(1, 6, 2, 2, 16))
     disp = torch.full((1, 2, 2), 5.0, dtype=torch.float64)
     cluster_modes(m, disp, 16)

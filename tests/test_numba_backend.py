@@ -74,3 +74,12 @@ def test_auto_choice() -> None:
     with torch.no_grad():
         assert use_numba("auto", leaf)
     assert use_numba("numba", leaf)
+
+
+def test_import_does_not_load_numba() -> None:
+    import subprocess
+    import sys
+
+    code = "import sys, midas_loss; print('numba' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"
