@@ -18,7 +18,6 @@ empty numba cache.
 
 from __future__ import annotations
 
-import argparse
 import hashlib
 import json
 import os
@@ -28,6 +27,9 @@ import tempfile
 import time
 
 HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, HERE)
+from _args import target_parser  # noqa: E402
+
 RELEASE_S = {"128x256": 2.8, "256x512": 13.0, "540x960": 69.0}
 
 
@@ -82,14 +84,7 @@ def _modes(h: int, w: int, args, path: str) -> tuple[int, float]:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--sizes", nargs="+", default=["128x256", "256x512", "540x960"])
-    ap.add_argument("--bins", type=int, default=192)
-    ap.add_argument("--members", type=int, default=9)
-    ap.add_argument("--max-modes", type=int, default=8)
-    ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--repeat", type=int, default=5)
-    ap.add_argument("--child", help=argparse.SUPPRESS)
+    ap = target_parser(__doc__, repeat=5)
     args = ap.parse_args()
     if args.child:
         print(json.dumps(_child(*json.loads(args.child))))

@@ -14,7 +14,6 @@ that compiles them); ``vs torch`` is the torch row's time over this row's, per c
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import subprocess
@@ -22,6 +21,8 @@ import sys
 import time
 
 HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, HERE)
+from _args import target_parser  # noqa: E402
 
 
 def _child(
@@ -69,15 +70,8 @@ def run(kind: str, h: int, w: int, args, max_modes: int | None, backend: str) ->
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--sizes", nargs="+", default=["128x256", "256x512", "540x960"])
-    ap.add_argument("--bins", type=int, default=192)
-    ap.add_argument("--members", type=int, default=9)
-    ap.add_argument("--max-modes", type=int, default=8)
-    ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--repeat", type=int, default=3)
+    ap = target_parser(__doc__, repeat=3)
     ap.add_argument("--backends", nargs="+", default=["torch", "numba"], choices=["torch", "numba"])
-    ap.add_argument("--child", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child:
         print(json.dumps(_child(*json.loads(args.child))))

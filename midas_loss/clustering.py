@@ -126,33 +126,21 @@ def cluster_modes(
         raise ValueError(f"disp: expected device {pts.device} (that of modes), got {disp.device}")
 
     dt = torch.promote_types(pts.dtype, torch.float32)
+    options = {
+        "radius": radius,
+        "min_pts": min_pts,
+        "label_weight": label_weight,
+        "label_scale": label_scale,
+        "max_clusters": max_clusters,
+        "drop_noise": drop_noise,
+    }
     if use_numba(backend, pts, disp):
         from ._cluster_numba import cluster_numba
 
-        return cluster_numba(
-            pts.to(dt),
-            disp.to(dt),
-            num_bins,
-            radius=radius,
-            min_pts=min_pts,
-            label_weight=label_weight,
-            label_scale=label_scale,
-            max_clusters=max_clusters,
-            drop_noise=drop_noise,
-        )
+        return cluster_numba(pts.to(dt), disp.to(dt), num_bins, **options)
     rows = max(1, CHUNK_POINTS // max(1, b_ * (n + 1) * w))
     parts = [
-        _cluster_rows(
-            pts[..., r0 : r0 + rows, :].to(dt),
-            disp[:, r0 : r0 + rows].to(dt),
-            num_bins,
-            radius=radius,
-            min_pts=min_pts,
-            label_weight=label_weight,
-            label_scale=label_scale,
-            max_clusters=max_clusters,
-            drop_noise=drop_noise,
-        )
+        _cluster_rows(pts[..., r0 : r0 + rows, :].to(dt), disp[:, r0 : r0 + rows].to(dt), num_bins, **options)
         for r0 in range(0, h, rows)
     ]
     k_out = max_clusters if max_clusters is not None else max((q.shape[1] for q in parts), default=0)
