@@ -88,6 +88,7 @@ def child(kind: str, h: int, w: int, repeat: int, release: str | None) -> dict:
             best, cpu = min(best, time.perf_counter() - t0), min(cpu, time.process_time() - c0)
         return best, cpu
 
+    fn()  # warm-up: loads (or compiles) the numba kernels, which is not the call's memory
     (best, cpu), peak = peak_extra_mib(timed)
     return {"ms": best * 1e3, "cpu": cpu * 1e3, "peak": peak}
 
