@@ -9,7 +9,8 @@ Per pixel the valid points (~73 for 9 members x 8 modes) are gathered into a sma
 array and sorted by mu (a counting sort into buckets of mu over [0, num_bins), then an
 insertion sort within the buckets), then a few linear passes find the core points, the
 clusters, the border points' clusters and the sums. Rows of pixels (B * H) run in parallel;
-each row allocates its scratch once and writes its output planes as whole rows.
+each row allocates its scratch once, copies the points of 32 pixels at a time into a contiguous
+block, and writes its output planes as whole rows.
 
 When ``max_clusters`` is not given, the number of output slots K' is the largest cluster count
 of any pixel, known only after clustering: the first pass writes at most ``FIRST_SLOTS`` slots
@@ -31,6 +32,9 @@ __all__: list[str] = []  # private module
 
 #: Slots written by the first pass when ``max_clusters`` is None (see the module docstring).
 FIRST_SLOTS = 16
+
+#: Pixels whose points are copied together into a contiguous scratch block (compiled in).
+GATHER_BLOCK = 32
 
 
 @njit()
@@ -245,7 +249,17 @@ def _cluster_kernel(
         key = np.empty(p, dtype=np.float32)
         order = np.empty(p, dtype=np.int64)
         res = np.empty((k_out, 3, width), dtype=pts.dtype)  # the row's output
+        # The points of GATHER_BLOCK pixels at a time, contiguous: the modes' stride along N
+        # and the channels is H * W, which maps one pixel's points onto one cache set.
+        blk = np.empty((n_pts, 3, GATHER_BLOCK), dtype=pts.dtype)
         for x in range(width):
+            j0 = x % GATHER_BLOCK
+            if j0 == 0:
+                nj = min(GATHER_BLOCK, width - x)
+                for k in range(n_pts):
+                    for ch in range(3):
+                        for jj in range(nj):
+                            blk[k, ch, jj] = pts[b, k, ch, y, x + jj]
             if redo_above >= 0 and counts[b, y, x] <= redo_above:
                 continue
             lab = label[b, y, x]
@@ -256,12 +270,12 @@ def _cluster_kernel(
                     start[c] = 0
                 n = 0
                 for k in range(n_pts):
-                    wk = pts[b, k, 0, y, x]
-                    mk = pts[b, k, 1, y, x]
+                    wk = blk[k, 0, j0]
+                    mk = blk[k, 1, j0]
                     if wk > 0 and np.isfinite(mk):
                         gw[n] = wk
                         gmu[n] = mk
-                        gb[n] = pts[b, k, 2, y, x]
+                        gb[n] = blk[k, 2, j0]
                         c = _bucket(mk, scale, n_buckets)
                         bucket[n] = c
                         start[c + 1] += 1
