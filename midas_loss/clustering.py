@@ -127,7 +127,10 @@ def cluster_modes(
 
     dt = torch.promote_types(pts.dtype, torch.float32)
     options = {
-        "radius": radius,
+        # A radius beyond the compute dtype's range would round to inf (and break the
+        # strict "gap > radius" test that opens the first cluster): any finite gap is within
+        # the largest finite value, so that is the same neighbourhood.
+        "radius": min(float(radius), float(torch.finfo(dt).max)),
         "min_pts": min_pts,
         "label_weight": label_weight,
         "label_scale": label_scale,

@@ -298,3 +298,13 @@ def test_numba_backend_is_the_auto_choice_on_cpu(monkeypatch: pytest.MonkeyPatch
     cluster_modes(m.half(), disp, 16)  # half precision: the torch code
     cluster_modes(m, disp, 16, backend="torch")
     assert len(calls) == 2
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_radius_beyond_float32_range_is_one_neighbourhood(backend: str) -> None:
+    # 1e39 overflows float32: it used to crash the torch code ("index -1 is out of bounds").
+    m = torch.from_numpy(random_modes(1, 6, 2, 2, 32)).float()
+    disp = torch.full((1, 2, 2), 5.0)
+    out = cluster_modes(m, disp, 32, radius=1e39, backend=backend)
+    ref = cluster_modes(m, disp, 32, radius=1e6, backend="torch")  # also spans every point
+    assert torch.equal(out, ref) and out.shape[1] == 1
