@@ -81,10 +81,17 @@ def _peaks(x: Tensor, asc: Tensor, desc: Tensor, eps: float) -> Tensor:
     return peak
 
 
+#: The torch code splits every volume into at least this many row chunks (see _row_chunks):
+#: measured at 1 x 192 x 128 x 256 (24 MB), 4 chunks took 91 / 107 MB of extra memory (K = 8 /
+#: all modes, 3.8x / 4.5x the input), 8 chunks 56 / 63 MB (2.3x / 2.6x) for 13% more time.
+MIN_CHUNKS = 8
+
+
 def _row_chunks(b: int, d: int, h: int, w: int) -> list[tuple[int, int]]:
-    # At most CHUNK_ELEMENTS, and at most a quarter of the volume: the work space is about 35
-    # bytes per chunk element (~9 float32 elements), so the extra memory stays near 2x the input.
-    budget = min(CHUNK_ELEMENTS, max(b * d * w, (b * d * h * w) // 4))
+    # At most CHUNK_ELEMENTS, and at most 1 / MIN_CHUNKS of the volume: the work space is about
+    # 35 bytes per chunk element (~9 float32 elements), so the extra memory stays within ~2.5x
+    # the input on small volumes.
+    budget = min(CHUNK_ELEMENTS, max(b * d * w, (b * d * h * w) // MIN_CHUNKS))
     rows = max(1, budget // max(1, b * d * w))
     return [(r, min(h, r + rows)) for r in range(0, h, rows)]
 
