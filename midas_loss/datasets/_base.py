@@ -85,6 +85,15 @@ def require_file(dataset: str, path: str, what: str, pair: str) -> str:
     return path
 
 
+def scene_names(folder: str, missing: str) -> list[str]:
+    """The sub-folders of ``folder`` holding an ``im0.png`` (Middlebury/ETH3D scenes), sorted;
+    if there are none, a ``ValueError`` with the caller's message ``missing``."""
+    scenes = sorted(s for s in os.listdir(folder) if os.path.isfile(os.path.join(folder, s, "im0.png")))
+    if not scenes:
+        raise ValueError(missing)
+    return scenes
+
+
 def read_mask255(path: str) -> np.ndarray:
     """A mask PNG (Middlebury/ETH3D ``mask0nocc.png``): true where the value is 255."""
     from PIL import Image  # pillow is needed for every PNG here

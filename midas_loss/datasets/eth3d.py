@@ -23,7 +23,15 @@ from typing import ClassVar
 import numpy as np
 
 from ..io.pfm import read_pfm
-from ._base import Region, StereoBenchmark, _Files, require_dir, require_file, resolve_root
+from ._base import (
+    Region,
+    StereoBenchmark,
+    _Files,
+    require_dir,
+    require_file,
+    resolve_root,
+    scene_names,
+)
 
 __all__ = ["ETH3D"]
 
@@ -64,14 +72,11 @@ class ETH3D(StereoBenchmark):
             gt = os.path.join(self.root, "two_view_training_gt")
         else:
             gt = images
-        scenes = sorted(
-            s for s in os.listdir(images) if os.path.isfile(os.path.join(images, s, "im0.png"))
+        scenes = scene_names(
+            images,
+            f"{self.name}: expected scene folders holding im0.png, im1.png under "
+            f"{images!r} (root {self.root!r}; the 'two_view_training' archive), found none",
         )
-        if not scenes:
-            raise ValueError(
-                f"{self.name}: expected scene folders holding im0.png, im1.png under "
-                f"{images!r} (root {self.root!r}; the 'two_view_training' archive), found none"
-            )
         out = []
         for s in scenes:
             d = os.path.join(images, s)

@@ -42,6 +42,7 @@ from ._base import (
     _Files,
     finite_positive,
     require_file,
+    scene_names,
 )
 
 __all__ = ["Middlebury", "Resolution", "halve_block_mean"]
@@ -53,15 +54,12 @@ SCENE_FILES = ("im0.png", "im1.png", "disp0GT.pfm", "mask0nocc.png")
 
 
 def scan_scenes(dataset: str, folder: str, root: str, region: Region) -> list[_Files]:
-    """The scenes of a Middlebury/ETH3D-style folder (one sub-folder with ``im0.png`` each)."""
-    scenes = sorted(
-        s for s in os.listdir(folder) if os.path.isfile(os.path.join(folder, s, "im0.png"))
+    """The scenes of a Middlebury-style folder (one sub-folder with ``im0.png`` each)."""
+    scenes = scene_names(
+        folder,
+        f"{dataset}: expected scene folders holding {', '.join(SCENE_FILES)} under "
+        f"{folder!r}, found none (root {root!r})",
     )
-    if not scenes:
-        raise ValueError(
-            f"{dataset}: expected scene folders holding {', '.join(SCENE_FILES)} under "
-            f"{folder!r}, found none (root {root!r})"
-        )
     out = []
     for s in scenes:
         d = os.path.join(folder, s)
