@@ -26,7 +26,7 @@ import torch
 from torch import Tensor
 
 from ._jit import njit, prange
-from ._numba import as_array, run
+from ._numba import as_array, run, scalar
 
 __all__: list[str] = []  # private module
 
@@ -351,13 +351,15 @@ def cluster_numba(
     """
     dt = pts.dtype
     b_, n, _, h, w = pts.shape
-    np_dt = np.float32 if dt == torch.float32 else np.float64
     pts_a = as_array(pts.contiguous())
     label_a = as_array(label.to(dt).contiguous())
     slots = max_clusters if max_clusters is not None else min(FIRST_SLOTS, n + 1)
     counts = np.zeros((b_, h, w), dtype=np.int64)
     out = torch.empty(b_, slots, 3, h, w, dtype=dt)
-    scalars = (np_dt(num_bins), np_dt(radius), int(min_pts), np_dt(label_weight), np_dt(label_scale), bool(drop_noise))
+    scalars = (
+        scalar(num_bins, dt), scalar(radius, dt), int(min_pts), scalar(label_weight, dt), scalar(label_scale, dt),
+        bool(drop_noise),
+    )
     run(_cluster_kernel, pts_a, label_a, *scalars, -1, as_array(out), counts)
     if max_clusters is not None:
         return out

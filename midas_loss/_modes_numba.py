@@ -26,7 +26,7 @@ import torch
 from torch import Tensor
 
 from ._jit import njit, prange
-from ._numba import as_array, run
+from ._numba import as_array, run, scalar
 
 __all__: list[str] = []  # private module
 
@@ -75,7 +75,6 @@ def _modes_kernel(x, eps, sigma, k, out, block, table):  # pragma: no cover - co
         rmap = np.empty((nd, block), np.int32)
         bits = np.empty((nq, block), np.uint64)
         start = np.empty(block, np.int32)
-        top = np.empty(nd, np.int32)
         lo = np.empty(nd, np.int32)
         hi = np.empty(nd, np.int32)
         key = np.empty(nd, x.dtype)
@@ -126,7 +125,6 @@ def _modes_kernel(x, eps, sigma, k, out, block, table):  # pragma: no cover - co
                     while word != 0:
                         t = word & (~word + one)  # lowest set bit
                         m = q * 64 + table[(t * magic) >> np.uint64(58)]
-                        top[n] = m
                         lo[n] = lmap[m, j]
                         hi[n] = rmap[m, j]
                         key[n] = buf[m + 1, j]
@@ -188,17 +186,12 @@ def _modes_kernel(x, eps, sigma, k, out, block, table):  # pragma: no cover - co
                         out[b, s, c, h, w0 + j] = res[s, c, j]
 
 
-def _scalar(value: float, dtype: torch.dtype) -> np.floating:
-    """``value`` in the input's dtype, as torch compares a tensor with a Python scalar."""
-    return np.float32(value) if dtype == torch.float32 else np.float64(value)
-
-
 def count_modes_numba(prob: Tensor, eps: float, sigma: float) -> Tensor:
     """Per-pixel mode counts (B, H, W), int64, of a float32/float64 CPU volume."""
     b, _, h, w = prob.shape
     counts = np.empty((b, h, w), dtype=np.int64)
     if counts.size:
-        run(_count_kernel, as_array(prob), _scalar(eps, prob.dtype), _scalar(sigma, prob.dtype), counts)
+        run(_count_kernel, as_array(prob), scalar(eps, prob.dtype), scalar(sigma, prob.dtype), counts)
     return torch.from_numpy(counts)
 
 
@@ -207,7 +200,7 @@ def find_modes_numba(prob: Tensor, eps: float, sigma: float, max_modes: int | No
     count over pixels."""
     b, _, h, w = prob.shape
     x = as_array(prob)
-    e, s = _scalar(eps, prob.dtype), _scalar(sigma, prob.dtype)
+    e, s = scalar(eps, prob.dtype), scalar(sigma, prob.dtype)
     if max_modes is None:
         counts = count_modes_numba(prob, eps, sigma)
         k = int(counts.max()) if counts.numel() else 0

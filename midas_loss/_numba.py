@@ -23,6 +23,7 @@ import threading
 from collections.abc import Callable
 from typing import Any, Literal
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -95,6 +96,12 @@ def use_numba(backend: str, *tensors: Tensor) -> bool:
 def as_array(t: Tensor) -> Any:
     """A numpy view of a CPU tensor (no copy, strides kept; gradients are not followed)."""
     return t.detach().numpy()
+
+
+def scalar(value: float, dtype: torch.dtype) -> Any:
+    """``value`` as a numpy scalar of a kernel dtype (float32 or float64), so a compiled
+    comparison or sum runs in that dtype, as torch does with a tensor and a Python scalar."""
+    return np.float32(value) if dtype == torch.float32 else np.float64(value)
 
 
 def run(kernel: Callable[..., Any], *args: Any) -> Any:

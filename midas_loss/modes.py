@@ -229,8 +229,8 @@ def find_modes(
 
     Exactly the paper's loop (see the module docstring), vectorized over all pixels and
     processed in row chunks of about :data:`CHUNK_ELEMENTS` volume elements; or, on a CPU
-    with numba installed, one compiled pass over each pixel's bins (the same rules; 5-15x
-    faster, and no work space beyond the output).
+    with numba installed, a compiled kernel over blocks of pixels (the same rules; 7-10x
+    faster, and no work space beyond the output and per-row scratch).
 
     Args:
         prob: Probability volume over disparity bins d = 0..D-1. It need not be normalised;
