@@ -5,7 +5,7 @@ import pytest
 
 from midas_loss._numba import HAVE_NUMBA
 
-BACKENDS = [
-    "torch",
-    pytest.param("numba", marks=pytest.mark.skipif(not HAVE_NUMBA, reason="numba is not installed")),
-]
+#: Skips a test (or, as ``pytestmark``, a module) when numba is not installed.
+needs_numba = pytest.mark.skipif(not HAVE_NUMBA, reason="numba is not installed")
+
+BACKENDS = ["torch", pytest.param("numba", marks=needs_numba)]

@@ -8,16 +8,12 @@ import re
 import numpy as np
 import pytest
 import torch
-from _backends import BACKENDS
+from _backends import BACKENDS, needs_numba
 from _reference import cluster_reference
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-import midas_loss._cluster_numba as cluster_numba_mod
 from midas_loss import cluster_modes
-from midas_loss._numba import HAVE_NUMBA
-
-needs_numba = pytest.mark.skipif(not HAVE_NUMBA, reason="numba is not installed")
 
 RNG = np.random.default_rng(7)
 
@@ -268,6 +264,8 @@ def test_numba_recluster_of_busy_pixels(monkeypatch: pytest.MonkeyPatch, first_s
     m, disp = adversarial_modes(2, 20, 4, 5, 64)
     pts, label = torch.from_numpy(m), torch.from_numpy(disp)
     ref = cluster_modes(pts, label, 64, drop_noise=False, backend="torch")
+    import midas_loss._cluster_numba as cluster_numba_mod  # needs numba
+
     monkeypatch.setattr(cluster_numba_mod, "FIRST_SLOTS", first_slots)
     got = cluster_modes(pts, label, 64, drop_noise=False, backend="numba")
     assert got.is_contiguous()
@@ -287,6 +285,8 @@ def test_no_valid_label_gives_no_slots(backend: str) -> None:
 
 @needs_numba
 def test_numba_backend_is_the_auto_choice_on_cpu(monkeypatch: pytest.MonkeyPatch) -> None:
+    import midas_loss._cluster_numba as cluster_numba_mod  # needs numba
+
     calls = []
     real = cluster_numba_mod.cluster_numba
     monkeypatch.setattr(cluster_numba_mod, "cluster_numba", lambda *a, **k: calls.append(1) or real(*a, **k))

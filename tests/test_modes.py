@@ -7,7 +7,7 @@ import re
 import numpy as np
 import pytest
 import torch
-from _backends import BACKENDS
+from _backends import BACKENDS, needs_numba
 from _reference import algorithm1, find_modes_reference
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -190,7 +190,6 @@ def test_property_weights_partition_mass(backend: str, values: list[float]) -> N
     assert (out[0, :, 2] >= 0).all()
 
 
-needs_numba = pytest.mark.skipif(not HAVE_NUMBA, reason="numba is not installed")
 
 
 @needs_numba

@@ -5,13 +5,13 @@ from __future__ import annotations
 import multiprocessing as mp
 import threading
 
-import pytest
 import torch
+from _backends import needs_numba
 
 from midas_loss import find_modes
-from midas_loss._numba import HAVE_NUMBA, use_numba
+from midas_loss._numba import use_numba
 
-pytestmark = pytest.mark.skipif(not HAVE_NUMBA, reason="numba is not installed")
+pytestmark = needs_numba
 
 
 def _child(x: torch.Tensor, queue) -> None:  # runs in a forked process
