@@ -31,9 +31,17 @@ from ._numba import as_array, run, scalar
 __all__: list[str] = []  # private module
 
 
+@njit(inline="always")
+def _is_peak(before, value, after, eps, sigma):  # pragma: no cover - compiled
+    """Algorithm 1's extraction seeds: ``value > eps``, the left edge not descending and the
+    right edge not ascending (a missing neighbour is passed as -inf: never an edge)."""
+    return (value > eps) & (not (before - value > sigma)) & (not (after - value > sigma))
+
+
 @njit(parallel=True)
 def _count_kernel(x, eps, sigma, counts):  # pragma: no cover - compiled
     nb, nd, nh, nw = x.shape
+    pad = np.full(1, -np.inf, x.dtype)[0]  # in x's dtype: the edge tests stay in that dtype
     for row in prange(nb * nh):
         b = row // nh
         h = row - b * nh
@@ -41,13 +49,9 @@ def _count_kernel(x, eps, sigma, counts):  # pragma: no cover - compiled
             counts[b, h, w] = 0
         for m in range(nd):
             for w in range(nw):
-                v = x[b, m, h, w]
-                peak = v > eps
-                if m > 0:
-                    peak &= not (x[b, m - 1, h, w] - v > sigma)
-                if m < nd - 1:
-                    peak &= not (x[b, m + 1, h, w] - v > sigma)
-                counts[b, h, w] += peak
+                before = x[b, m - 1, h, w] if m > 0 else pad
+                after = x[b, m + 1, h, w] if m < nd - 1 else pad
+                counts[b, h, w] += _is_peak(before, x[b, m, h, w], after, eps, sigma)
 
 
 #: Pixels of a row handled together: their bins are copied into a contiguous (D + 2, BLOCK)
@@ -108,8 +112,7 @@ def _modes_kernel(x, eps, sigma, k, out, block, table):  # pragma: no cover - co
                     s = s if v - pv > sigma else m
                     start[j] = s
                     lmap[m, j] = s
-                    pk = (v > eps) & (not (pv - v > sigma)) & (not (nv - v > sigma))
-                    bits[q, j] |= np.uint64(pk) << sh
+                    bits[q, j] |= np.uint64(_is_peak(pv, v, nv, eps, sigma)) << sh
             for j in range(nj):
                 rmap[nd - 1, j] = nd - 1
             for m in range(nd - 2, -1, -1):
