@@ -1,4 +1,4 @@
-"""pytest-benchmark: the official preset's mode split and clustering (midas_loss._official).
+"""pytest-benchmark: the official preset's mode split and clustering (midas_loss.official.split_cluster).
 
     python -m pytest benchmarks/bench_official.py --benchmark-only --benchmark-group-by=param:size
 
@@ -15,7 +15,7 @@ import torch
 from _volumes import ensemble, noisy_volume
 from official_table import release_functions
 
-from midas_loss._official import official_cluster_modes, official_find_modes
+from midas_loss.official.split_cluster import official_cluster_modes, official_find_modes
 
 SIZES = {"128x256": (128, 256), "256x512": (256, 512)}
 

@@ -22,7 +22,7 @@ Vectorized: sort the points' mu per pixel, count neighbourhoods with ``searchsor
 cluster starts among the cores with a running maximum, number clusters with a cumulative sum
 and fuse with ``scatter_add``. No per-pixel loops. On float32/float64 CPU tensors with numba
 installed, ``backend="auto"`` runs a compiled per-pixel kernel instead
-(:mod:`midas_loss._cluster_numba`; 4-7x faster and a tenth of the extra memory on 9 members'
+(:mod:`midas_loss.kernels.cluster_numba`; 4-7x faster and a tenth of the extra memory on 9 members'
 modes, ``benchmarks/cluster_table.py``), which gives the same result bit for bit.
 
 With ``min_pts <= 2`` (the paper's 2) every point with a neighbour is a core point, so the
@@ -39,9 +39,9 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor
 
-from ._checks import check_disparity, check_number, check_optional_int, check_params
-from ._numba import Backend, use_numba
-from ._scan import pack_order_key, running_max, running_min_reversed, unpack_order_index
+from .core.checks import check_disparity, check_number, check_optional_int, check_params
+from .kernels.runtime import Backend, use_numba
+from .kernels.scan import pack_order_key, running_max, running_min_reversed, unpack_order_index
 
 __all__ = ["cluster_modes"]
 
@@ -138,7 +138,7 @@ def cluster_modes(
         "drop_noise": drop_noise,
     }
     if use_numba(backend, pts, disp):
-        from ._cluster_numba import cluster_numba
+        from .kernels.cluster_numba import cluster_numba
 
         return cluster_numba(pts.to(dt), disp.to(dt), num_bins, **options)
     rows = max(1, CHUNK_POINTS // max(1, b_ * (n + 1) * w))

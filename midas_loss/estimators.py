@@ -22,8 +22,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from . import _dme
-from ._checks import check_volume
+from .kernels import dme as _dme
+from .core.checks import check_volume
 
 __all__ = ["DME", "ArgmaxDisparity", "SoftArgmin", "argmax_disparity", "dme", "soft_argmin"]
 

@@ -45,7 +45,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from ._checks import (
+from .core.checks import (
     _shape,
     check_choice,
     check_disparity,
@@ -59,7 +59,7 @@ from ._checks import (
     check_tensor,
     check_volume,
 )
-from ._mixture_ce import MixtureCE
+from .kernels.mixture_ce import MixtureCE
 from .mixture import MIN_SCALE, _compute_dtype, _mixture_coefficients, default_chunk_elements
 from .presets import PRESETS, official_label_correction
 

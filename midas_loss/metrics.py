@@ -28,7 +28,7 @@ from typing import Literal
 import torch
 from torch import Tensor, nn
 
-from ._checks import (
+from .core.checks import (
     check_choice,
     check_disparity,
     check_floating,

@@ -42,7 +42,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from ._checks import check_number, check_params
+from .core.checks import check_number, check_params
 
 __all__ = [
     "CPU_CHUNK_ELEMENTS",

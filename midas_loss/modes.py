@@ -51,9 +51,9 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from ._checks import check_number, check_optional_int, check_volume
-from ._numba import Backend, use_numba
-from ._scan import (
+from .core.checks import check_number, check_optional_int, check_volume
+from .kernels.runtime import Backend, use_numba
+from .kernels.scan import (
     index_dtype,
     pack_order_key,
     running_max,
@@ -272,7 +272,7 @@ def find_modes(
     _check_thresholds(eps, sigma)
     max_modes = check_optional_int("max_modes", max_modes, minimum=1)
     if use_numba(backend, prob):
-        from ._modes_numba import find_modes_numba
+        from .kernels.modes_numba import find_modes_numba
 
         return find_modes_numba(prob, eps, sigma, max_modes)
     b, d, h, w = prob.shape
@@ -311,7 +311,7 @@ def count_modes(
     prob = check_volume("prob", prob)
     _check_thresholds(eps, sigma)
     if use_numba(backend, prob):
-        from ._modes_numba import count_modes_numba
+        from .kernels.modes_numba import count_modes_numba
 
         return count_modes_numba(prob, eps, sigma)
     b, d, h, w = prob.shape

@@ -17,7 +17,7 @@ from typing import Literal
 import torch
 from torch import Tensor
 
-from ._checks import check_disparity, check_number, check_params
+from .core.checks import check_disparity, check_number, check_params
 
 __all__ = ["PRESETS", "Preset", "official_label_correction"]
 

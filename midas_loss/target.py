@@ -8,8 +8,8 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from ._checks import check_choice, check_disparity, check_members, check_number, check_optional_int
-from ._numba import BACKENDS, Backend
+from .core.checks import check_choice, check_disparity, check_members, check_number, check_optional_int
+from .kernels.runtime import BACKENDS, Backend
 from .clustering import cluster_modes
 from .modes import find_modes
 from .presets import PRESETS, Preset
@@ -91,7 +91,7 @@ def midas_target(
     if disp.device != members[0].device:
         raise ValueError(f"disp: expected device {members[0].device} (that of the volumes), got {disp.device}")
     if preset == "official":
-        from ._official import official_cluster_modes, official_find_modes
+        from .official.split_cluster import official_cluster_modes, official_find_modes
 
         modes = [official_find_modes(m, eps=eps, check_values=False) for m in members]
         return official_cluster_modes(

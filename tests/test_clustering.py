@@ -264,7 +264,7 @@ def test_numba_recluster_of_busy_pixels(monkeypatch: pytest.MonkeyPatch, first_s
     m, disp = adversarial_modes(2, 20, 4, 5, 64)
     pts, label = torch.from_numpy(m), torch.from_numpy(disp)
     ref = cluster_modes(pts, label, 64, drop_noise=False, backend="torch")
-    import midas_loss._cluster_numba as cluster_numba_mod  # needs numba
+    import midas_loss.kernels.cluster_numba as cluster_numba_mod  # needs numba
 
     monkeypatch.setattr(cluster_numba_mod, "FIRST_SLOTS", first_slots)
     got = cluster_modes(pts, label, 64, drop_noise=False, backend="numba")
@@ -285,7 +285,7 @@ def test_no_valid_label_gives_no_slots(backend: str) -> None:
 
 @needs_numba
 def test_numba_backend_is_the_auto_choice_on_cpu(monkeypatch: pytest.MonkeyPatch) -> None:
-    import midas_loss._cluster_numba as cluster_numba_mod  # needs numba
+    import midas_loss.kernels.cluster_numba as cluster_numba_mod  # needs numba
 
     calls = []
     real = cluster_numba_mod.cluster_numba

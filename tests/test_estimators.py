@@ -217,7 +217,7 @@ def test_dme_property_matches_reference(d: int, seed: int, sparse: bool) -> None
 
 @pytest.mark.parametrize("budget", [1, 50, 200, 700])
 def test_dme_chunking_does_not_change_results(monkeypatch, budget: int) -> None:
-    from midas_loss import _dme
+    from midas_loss.kernels import dme as _dme
 
     prob = multimodal(3, 10, 5, 7, seed=9).requires_grad_(True)
     whole = dme(prob)
@@ -236,7 +236,7 @@ def test_dme_chunking_does_not_change_results(monkeypatch, budget: int) -> None:
     [(3, 5, 7, 1), (3, 5, 7, 30), (3, 5, 7, 40), (2, 9, 4, 1000), (1, 4, 10, 25)],
 )
 def test_chunks_cover_every_pixel_once(batch: int, height: int, per_row: int, budget: int) -> None:
-    from midas_loss import _dme
+    from midas_loss.kernels import dme as _dme
 
     hits = torch.zeros(batch, height, dtype=torch.int64)
     for bs, hs in _dme.chunks(batch, height, per_row, budget):

@@ -18,7 +18,7 @@ from test_datasets import PAIRS, H, W, expected, fake_left, make_all, make_kitti
 
 from midas_loss.datasets import DATASETS, KITTI2015, get_dataset
 from midas_loss.estimators import argmax_disparity, dme, soft_argmin
-from midas_loss.evaluate import (
+from midas_loss.offline.evaluate import (
     PROTOCOL,
     EvaluationReport,
     add_evaluate_parser,

@@ -16,7 +16,7 @@ import torch.nn.functional as F
 pytest.importorskip("PIL")
 from PIL import Image
 
-from midas_loss.generate import GenerationSummary, generate_targets, load_ensemble, pad_to_multiple
+from midas_loss.offline.generate import GenerationSummary, generate_targets, load_ensemble, pad_to_multiple
 from midas_loss.io import (
     CacheFileError,
     image_to_tensor,
@@ -397,7 +397,7 @@ def test_failed_sample_is_reported_and_run_goes_on(data, tmp_path: Path) -> None
 
 
 def test_stats_definitions() -> None:
-    from midas_loss.generate import _image_stats
+    from midas_loss.offline.generate import _image_stats
 
     p = torch.zeros(3, 3, 1, 4)
     p[:, 2] = 1

@@ -14,7 +14,7 @@ pytest.importorskip("PIL")
 import torch.distributed as dist
 from test_generate import REPO, cache_files, make_dataset, one_thread, write_ensemble
 
-from midas_loss.generate import generate_targets
+from midas_loss.offline.generate import generate_targets
 
 pytestmark = pytest.mark.skipif(
     not dist.is_available() or not dist.is_gloo_available(), reason="needs gloo"

@@ -14,7 +14,7 @@ from hypothesis import strategies as st
 
 import midas_loss.modes as modes_mod
 from midas_loss import count_modes, find_modes
-from midas_loss._numba import HAVE_NUMBA
+from midas_loss.kernels.runtime import HAVE_NUMBA
 
 RNG = np.random.default_rng(1234)
 

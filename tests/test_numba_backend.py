@@ -9,7 +9,7 @@ import torch
 from _backends import needs_numba
 
 from midas_loss import find_modes
-from midas_loss._numba import use_numba
+from midas_loss.kernels.runtime import use_numba
 
 pytestmark = needs_numba
 

@@ -1,4 +1,4 @@
-"""Tests of the ``preset="official"`` rules (midas_loss._official, midas_loss.presets).
+"""Tests of the ``preset="official"`` rules (midas_loss.official.split_cluster, midas_loss.presets).
 
 The references below are plain per-pixel loops written from the rules as issue 2 section 6
 states them (and as the release's generation.py / train.py behave), with the documented
@@ -19,8 +19,8 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-import midas_loss._official as official
-from midas_loss._official import official_cluster_modes, official_find_modes
+import midas_loss.official.split_cluster as official
+from midas_loss.official.split_cluster import official_cluster_modes, official_find_modes
 from midas_loss.presets import official_label_correction
 
 # --------------------------------------------------------------------------------------------

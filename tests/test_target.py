@@ -118,7 +118,7 @@ class TestErrors:
 
 
 def test_official_preset_runs_the_release_rules() -> None:
-    from midas_loss._official import official_cluster_modes, official_find_modes
+    from midas_loss.official.split_cluster import official_cluster_modes, official_find_modes
 
     members = ensemble(3, 1, 48, 3, 4)
     disp = torch.from_numpy(RNG.uniform(1, 47, (1, 3, 4)))

@@ -16,7 +16,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 from torch.utils.data import default_collate
 
-from .._checks import check_choice, check_number
+from ..core.checks import check_choice, check_number
 from ..estimators import dme
 from ..io.cache import CACHE_SUFFIX, load_target
 from ..io.filelist import cache_path_for

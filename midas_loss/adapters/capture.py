@@ -33,7 +33,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from .._checks import check_choice
+from ..core.checks import check_choice
 
 __all__ = ["RegressionKind", "VolumeCapture", "capture_volumes"]
 

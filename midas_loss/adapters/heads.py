@@ -22,7 +22,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from .._checks import check_choice, check_number, check_tensor
+from ..core.checks import check_choice, check_number, check_tensor
 from ..estimators import soft_argmin
 from ..losses import laplacian_ce, mixture_laplacian_ce
 

@@ -15,7 +15,7 @@ from __future__ import annotations
 import os
 from typing import Any
 
-from .._checks import check_choice
+from ..core.checks import check_choice
 from ._base import REGIONS, EvalSample, Region, StereoBenchmark
 from .eth3d import ETH3D
 from .kitti import KITTI2012, KITTI2015

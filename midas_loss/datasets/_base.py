@@ -9,7 +9,7 @@ from typing import ClassVar, Literal, NamedTuple
 import numpy as np
 import torch
 
-from .._checks import check_choice
+from ..core.checks import check_choice
 from ..io.images import read_image
 
 __all__: list[str] = []  # private module

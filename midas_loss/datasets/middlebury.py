@@ -33,7 +33,7 @@ from typing import ClassVar, Literal
 
 import numpy as np
 
-from .._checks import check_choice
+from ..core.checks import check_choice
 from ..io.pfm import read_pfm
 from ._base import (
     EvalSample,

@@ -43,7 +43,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .._checks import check_choice, check_number
+from ..core.checks import check_choice, check_number
 
 __all__ = [
     "CACHE_SUFFIX",

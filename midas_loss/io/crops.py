@@ -7,7 +7,7 @@ from typing import TypeVar
 import torch
 from torch import Tensor
 
-from .._checks import check_floating, check_number, check_tensor
+from ..core.checks import check_floating, check_number, check_tensor
 
 __all__ = ["paired_random_crop", "random_crop_offset", "scale_target"]
 

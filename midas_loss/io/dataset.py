@@ -11,7 +11,7 @@ import torch
 from torch import Tensor
 from torch.utils.data import Dataset
 
-from .._checks import check_choice, check_number, check_optional_int
+from ..core.checks import check_choice, check_number, check_optional_int
 from .cache import CACHE_SUFFIX, load_target, read_target_shape
 from .crops import random_crop_offset
 from .filelist import StereoSample, cache_path_for, read_filelist

@@ -15,7 +15,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .._checks import check_choice
+from ..core.checks import check_choice
 from .pfm import read_pfm
 
 __all__ = [

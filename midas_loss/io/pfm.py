@@ -168,7 +168,7 @@ def write_pfm(
     Shape:
         - array: (H, W) or (H, W, 3)
     """
-    from .._checks import check_choice, check_number
+    from ..core.checks import check_choice, check_number
 
     check_number("scale", scale, minimum=0.0, strict_min=True)
     check_choice("byteorder", byteorder, ("little", "big"))

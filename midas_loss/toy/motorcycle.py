@@ -29,7 +29,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from .._checks import check_choice, check_floating, check_number, check_rank
+from ..core.checks import check_choice, check_floating, check_number, check_rank
 from .textures import _skimage_data
 
 __all__ = ["StereoPair", "halve_stereo_pair", "load_motorcycle"]

@@ -28,7 +28,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from .._checks import check_choice, check_image_pair, check_number
+from ..core.checks import check_choice, check_image_pair, check_number
 
 __all__ = ["Arch", "InputRange", "TinyStereoNet"]
 

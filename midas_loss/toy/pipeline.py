@@ -59,7 +59,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from .._checks import check_choice, check_number
+from ..core.checks import check_choice, check_number
 
 __all__ = [
     "METHODS",

@@ -41,7 +41,7 @@ import torch
 from torch import Tensor
 from torch.utils.data import Dataset
 
-from .._checks import check_choice, check_number
+from ..core.checks import check_choice, check_number
 from .textures import DEFAULT_TEXTURES, _validate_names, load_texture, sample_texture
 
 __all__ = [

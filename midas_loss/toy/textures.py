@@ -21,7 +21,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from .._checks import check_choice
+from ..core.checks import check_choice
 
 __all__ = [
     "DEFAULT_TEXTURES",

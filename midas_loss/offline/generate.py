@@ -45,9 +45,9 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from ._checks import check_choice, check_number, check_optional_int
-from ._version import __version__
-from .io.cache import (
+from ..core.checks import check_choice, check_number, check_optional_int
+from .._version import __version__
+from ..io.cache import (
     CACHE_SUFFIX,
     FORMAT_NAME,
     FORMAT_VERSION,
@@ -55,8 +55,8 @@ from .io.cache import (
     save_target,
     verify_target,
 )
-from .io.filelist import StereoSample, cache_path_for, read_filelist
-from .io.images import Normalize, image_to_tensor, read_disparity, read_image
+from ..io.filelist import StereoSample, cache_path_for, read_filelist
+from ..io.images import Normalize, image_to_tensor, read_disparity, read_image
 
 __all__ = ["GenerationSummary", "generate_targets", "load_ensemble", "pad_to_multiple"]
 
@@ -487,7 +487,7 @@ def generate_targets(
         ValueError: Existing files made with other settings (without ``overwrite``), bad
             arguments, or a bad ensemble.
     """
-    from .target import MidasTarget
+    from ..target import MidasTarget
 
     check_number("pad_to", pad_to, minimum=1, integer=True)
     check_choice("precision", precision, ("fp32", "bf16", "fp16"))

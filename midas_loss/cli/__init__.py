@@ -1,7 +1,7 @@
 """Command line: ``midas-loss generate ...`` (also ``python -m midas_loss generate ...``).
 
 Under torchrun (``torchrun --nproc_per_node=N -m midas_loss generate ...``) the file list is
-sharded over the ranks; see :mod:`midas_loss.generate`.
+sharded over the ranks; see :mod:`midas_loss.offline.generate`.
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ def _optional_int(text: str) -> int | None:
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``midas-loss``."""
-    from ._version import __version__
+    from .._version import __version__
 
     parser = argparse.ArgumentParser(
         prog="midas-loss",
@@ -112,11 +112,11 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--compress-level", type=int, default=6, help="DEFLATE level 0-9")
     r.add_argument("--no-progress", action="store_true", help="no progress bar")
 
-    from .evaluate import add_evaluate_parser
+    from ..offline.evaluate import add_evaluate_parser
 
     add_evaluate_parser(sub)
 
-    from .toy.pipeline import add_arguments as add_demo_arguments
+    from ..toy.pipeline import add_arguments as add_demo_arguments
 
     add_demo_arguments(
         sub.add_parser(
@@ -143,7 +143,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``midas-loss`` console script; returns the exit status."""
     args = build_parser().parse_args(argv)
     if args.command == "generate":
-        from .generate import generate_targets
+        from ..offline.generate import generate_targets
 
         try:
             summary = generate_targets(
@@ -170,11 +170,11 @@ def main(argv: Sequence[str] | None = None) -> int:
             return 2
         return 1 if summary.failed else 0
     if args.command == "evaluate":
-        from .evaluate import run_evaluate
+        from ..offline.evaluate import run_evaluate
 
         return run_evaluate(args)
     if args.command == "demo":
-        from .toy.pipeline import run_from_args
+        from ..toy.pipeline import run_from_args
 
         return run_from_args(args)
     return 2  # pragma: no cover - argparse requires a command

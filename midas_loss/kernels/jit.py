@@ -1,7 +1,7 @@
 """numba's decorators for the compiled kernel modules (private; importing this imports numba).
 
-Only :mod:`midas_loss._modes_numba` and :mod:`midas_loss._cluster_numba` import it, and they
-are imported only when :func:`midas_loss._numba.use_numba` has chosen a kernel.
+Only :mod:`midas_loss.kernels.modes_numba` and :mod:`midas_loss.kernels.cluster_numba` import it, and they
+are imported only when :func:`midas_loss.kernels.runtime.use_numba` has chosen a kernel.
 """
 
 from __future__ import annotations
@@ -9,7 +9,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any
 
-from ._numba import numba_module
+from .runtime import numba_module
 
 __all__: list[str] = []  # private module
 

@@ -25,8 +25,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ._jit import njit, prange
-from ._numba import as_array, run, scalar
+from .jit import njit, prange
+from .runtime import as_array, run, scalar
 
 __all__: list[str] = []  # private module
 

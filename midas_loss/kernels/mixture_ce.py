@@ -26,7 +26,7 @@ import torch
 from torch import Tensor
 from torch.autograd.function import once_differentiable
 
-from .mixture import _for_chunks, _render_rows, _rows_per_chunk, _Workspace
+from ..mixture import _for_chunks, _render_rows, _rows_per_chunk, _Workspace
 
 __all__: list[str] = []  # private module
 

@@ -36,7 +36,7 @@ import math
 import torch
 from torch import Tensor
 
-from ._checks import (
+from ..core.checks import (
     check_disparity,
     check_finite,
     check_number,

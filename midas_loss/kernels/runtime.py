@@ -27,7 +27,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ._checks import check_choice
+from ..core.checks import check_choice
 
 __all__: list[str] = []  # private module
 

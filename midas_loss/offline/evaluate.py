@@ -14,7 +14,7 @@ KITTI, the non-occlusion masks on Middlebury and ETH3D); ``region=`` evaluates e
 inside the region.
 
 Per pair: the images are normalised, zero-padded at the top and on the right to a multiple of
-``pad_to`` (:func:`midas_loss.generate.pad_to_multiple`, as the upstream test loaders do), the
+``pad_to`` (:func:`midas_loss.offline.generate.pad_to_multiple`, as the upstream test loaders do), the
 model's volume (B, D, H', W') is cropped back to the image (the top rows and the right columns
 removed), the estimator (``dme`` | ``soft_argmin`` | ``argmax``) gives the disparity, and
 :class:`midas_loss.metrics.StereoMetrics` accumulates EPE, the bad-pixel rate and D1. With
@@ -44,12 +44,12 @@ from typing import Any, Literal
 import torch
 from torch import Tensor, nn
 
-from ._checks import check_choice, check_number, check_optional_int
-from .datasets import DATASETS, REGIONS, Region, StereoBenchmark, get_dataset
-from .estimators import argmax_disparity, dme, soft_argmin
+from ..core.checks import check_choice, check_number, check_optional_int
+from ..datasets import DATASETS, REGIONS, Region, StereoBenchmark, get_dataset
+from ..estimators import argmax_disparity, dme, soft_argmin
 from .generate import load_ensemble, pad_to_multiple
-from .io.images import Normalize, image_to_tensor
-from .metrics import StereoMetrics
+from ..io.images import Normalize, image_to_tensor
+from ..metrics import StereoMetrics
 
 __all__ = [
     "ESTIMATORS",
@@ -611,7 +611,7 @@ def load_models(spec: str) -> list[tuple[str, nn.Module]]:
 
     ``SPEC`` is ``path/to/file.py:fn`` or ``package.module:fn`` where ``fn`` returns a list of
     ``nn.Module`` (or is one), as for ``midas-loss generate --ensemble``
-    (:func:`midas_loss.generate.load_ensemble`); every entry is evaluated as a separate model
+    (:func:`midas_loss.offline.generate.load_ensemble`); every entry is evaluated as a separate model
     (e.g. one per checkpoint). Names: ``NAME`` (or ``SPEC``) for a single model, with
     ``[i]`` appended when there are several.
 
