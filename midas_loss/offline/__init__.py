@@ -1,1 +1,3 @@
-"""placeholder"""
+"""Offline jobs: target generation (:mod:`.generate`) and cross-domain evaluation
+(:mod:`.evaluate`), and what they share.
+"""
