@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import sys
 
-from midas_loss.toy.pipeline import main
+from midas_loss.cli.demo import main
 
 if __name__ == "__main__":  # required: the workers are spawned processes
     sys.exit(main())

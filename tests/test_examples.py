@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import argparse
 import itertools
 import json
@@ -16,6 +17,7 @@ import pytest
 import torch
 
 from midas_loss import midas_target
+from midas_loss.cli import demo as demo_cli
 from midas_loss.toy import pipeline as P
 
 REPO = Path(__file__).resolve().parents[1]
@@ -134,7 +136,7 @@ def test_demo_subcommand() -> None:
     if "demo" not in sub.choices:
         pytest.skip("midas-loss has no 'demo' subcommand yet (cli.py is the lead's)")
     args = build_parser().parse_args(["demo", "--quick", "--seeds", "3", "--out", "x"])
-    cfg = P.config_from_args(args)
+    cfg = demo_cli.config_from_args(args)
     assert cfg.seeds == (3,) and cfg.out == "x" and cfg.steps == P.PRESETS["quick"].steps
 
 
@@ -244,7 +246,7 @@ def test_schedule_and_estimate() -> None:
     assert P._schedule([5.0], 2) == 5.0
     calib = {"step_gwc": 0.5, "step_concat": 0.5, "forward_gwc": 0.05, "forward_concat": 0.05}
     one = P.estimate_seconds(P.PRESETS["default"], calib)
-    more = P.estimate_seconds(P.replace(P.PRESETS["default"], steps=1000), calib)
+    more = P.estimate_seconds(dataclasses.replace(P.PRESETS["default"], steps=1000), calib)
     assert one["total"] == pytest.approx(sum(v for k, v in one.items() if k != "total"))
     assert more["students"] > 1.9 * one["students"] - 60 and more["ensemble"] == one["ensemble"]
 
@@ -267,10 +269,10 @@ def test_config_validation(kw: dict, match: str) -> None:
 
 
 def test_config_from_args() -> None:
-    parser = P.add_arguments(argparse.ArgumentParser())
-    cfg = P.config_from_args(parser.parse_args(["--smoke", "--methods", "midas", "--no-figures"]))
+    parser = demo_cli.add_arguments(argparse.ArgumentParser())
+    cfg = demo_cli.config_from_args(parser.parse_args(["--smoke", "--methods", "midas", "--no-figures"]))
     assert cfg.methods == ("midas",) and not cfg.figures and cfg.workers == 1
-    cfg = P.config_from_args(parser.parse_args(["--steps", "7", "--seeds", "4", "5"]))
+    cfg = demo_cli.config_from_args(parser.parse_args(["--steps", "7", "--seeds", "4", "5"]))
     assert (
         cfg.steps == 7
         and cfg.seeds == (4, 5)

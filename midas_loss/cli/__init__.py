@@ -116,7 +116,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     add_evaluate_parser(sub)
 
-    from ..toy.pipeline import add_arguments as add_demo_arguments
+    from .demo import add_arguments as add_demo_arguments
 
     add_demo_arguments(
         sub.add_parser(
@@ -174,7 +174,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
         return run_evaluate(args)
     if args.command == "demo":
-        from ..toy.pipeline import run_from_args
+        from .demo import run_from_args
 
         return run_from_args(args)
     return 2  # pragma: no cover - argparse requires a command

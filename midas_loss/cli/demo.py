@@ -1,0 +1,125 @@
+"""``midas-loss demo``: the command line of the toy mini-pipeline (:mod:`midas_loss.toy`).
+
+Also ``python examples/mini_pipeline.py [options]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from collections.abc import Sequence
+from dataclasses import replace
+from typing import Any
+
+from ..toy.pipeline import METHODS, PRESETS, DemoConfig, run_pipeline
+
+__all__ = ["add_arguments", "config_from_args", "main", "run_from_args"]
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """Add the mini-pipeline's options to ``parser`` (``midas-loss demo`` and the example)."""
+    d = PRESETS["default"]
+    p = parser
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--quick", action="store_true", help="the <= 2 minute configuration")
+    g.add_argument("--smoke", action="store_true", help="a few seconds: checks that it runs (CI)")
+    p.add_argument("--out", default=None, help=f"output folder (default {d.out!r})")
+    p.add_argument(
+        "--seeds",
+        type=int,
+        nargs="+",
+        default=None,
+        metavar="S",
+        help=f"student seeds (default {list(d.seeds)})",
+    )
+    p.add_argument("--steps", type=int, default=None, help=f"steps per student (default {d.steps})")
+    p.add_argument(
+        "--member-seeds",
+        type=int,
+        nargs="+",
+        default=None,
+        metavar="S",
+        help=f"seeds per member architecture (default {list(d.member_seeds)})",
+    )
+    p.add_argument(
+        "--member-steps",
+        type=int,
+        default=None,
+        help=f"steps per ensemble member (default {d.member_steps})",
+    )
+    p.add_argument("--member-archs", nargs="+", choices=("gwc", "concat"), default=None)
+    p.add_argument("--methods", nargs="+", choices=tuple(METHODS), default=None)
+    p.add_argument("--train-pairs", type=int, default=None, help=f"default {d.train_pairs}")
+    p.add_argument("--batch-size", type=int, default=None, help=f"default {d.batch_size}")
+    p.add_argument(
+        "--width",
+        type=int,
+        default=None,
+        dest="net_width",
+        help=f"feature width of the networks (default {d.net_width})",
+    )
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        help="processes training side by side (default: 2, at most the CPUs; "
+        "1 = everything in this process)",
+    )
+    p.add_argument("--no-full", action="store_true", help="skip the full-resolution evaluation")
+    p.add_argument("--no-figures", action="store_true")
+    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--dry-run", action="store_true", help="print the plan and estimate only")
+    return p
+
+
+def config_from_args(args: argparse.Namespace) -> DemoConfig:
+    """The :class:`DemoConfig` that parsed arguments of :func:`add_arguments` describe."""
+    preset = "smoke" if args.smoke else "quick" if args.quick else "default"
+    cfg = PRESETS[preset]
+    kw: dict[str, Any] = {}
+    for name in (
+        "out",
+        "steps",
+        "member_steps",
+        "train_pairs",
+        "batch_size",
+        "net_width",
+        "workers",
+    ):
+        if getattr(args, name) is not None:
+            kw[name] = getattr(args, name)
+    for name in ("seeds", "member_seeds", "member_archs", "methods"):
+        if getattr(args, name) is not None:
+            kw[name] = tuple(getattr(args, name))
+    if "workers" not in kw:  # the preset's, but never more than the CPUs
+        kw["workers"] = max(1, min(cfg.workers, os.cpu_count() or 1))
+    if args.no_full:
+        kw["full_resolution"] = False
+    if args.no_figures:
+        kw["figures"] = False
+    if args.no_progress:
+        kw["progress"] = False
+    return replace(cfg, **kw)
+
+
+def run_from_args(args: argparse.Namespace) -> int:
+    """Run the pipeline for parsed arguments; returns the exit status."""
+    try:
+        cfg = config_from_args(args)
+    except (TypeError, ValueError) as e:
+        print(f"midas-loss demo: error: {e}", file=sys.stderr)
+        return 2
+    run_pipeline(cfg, dry_run=args.dry_run)
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python examples/mini_pipeline.py [options]``; returns the exit status."""
+    parser = argparse.ArgumentParser(
+        prog="mini_pipeline",
+        description="MIDAS at toy scale on a CPU: ensemble, targets with "
+        "midas-loss generate, students, evaluation on Middlebury Motorcycle.",
+    )
+    add_arguments(parser)
+    return run_from_args(parser.parse_args(argv))
