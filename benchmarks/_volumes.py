@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import torch
 
+#: (H, W) of the noisy-volume benchmarks (bench_target, bench_official).
+SIZES = {"128x256": (128, 256), "256x512": (256, 512)}
+
 
 def noisy_volume(
     b: int, d: int, h: int, w: int, *, seed: int = 0, floor: float = 0.05, roughness: float = 1.0
@@ -12,7 +15,7 @@ def noisy_volume(
 
     ``(1 - floor) * peaks + floor * softmax(roughness * N(0, 1))``. The defaults make the
     literal Algorithm 1 find more than 5 modes in nearly every pixel (median 10, max ~19 at
-    D = 192), like the noisy real volumes issue 2 describes; ``floor=0.2, roughness=0.5`` gives
+    D = 192), like noisy real volumes; ``floor=0.2, roughness=0.5`` gives
     a median of ~74 and up to ~90 modes.
     """
     g = torch.Generator().manual_seed(seed)

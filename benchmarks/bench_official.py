@@ -1,4 +1,4 @@
-"""pytest-benchmark: the official preset's mode split and clustering (midas_loss.official.split_cluster).
+"""pytest-benchmark: the official preset's mode split and clustering (midas_loss.official).
 
     python -m pytest benchmarks/bench_official.py --benchmark-only --benchmark-group-by=param:size
 
@@ -12,23 +12,10 @@ import os
 
 import pytest
 import torch
-from _volumes import ensemble, noisy_volume
+from _volumes import SIZES, ensemble
 from official_table import release_functions
 
-from midas_loss.official.split_cluster import official_cluster_modes, official_find_modes
-
-SIZES = {"128x256": (128, 256), "256x512": (256, 512)}
-
-
-@pytest.fixture(scope="module", params=sorted(SIZES))
-def size(request):
-    return request.param
-
-
-@pytest.fixture(scope="module")
-def volume(size):
-    return noisy_volume(1, 192, *SIZES[size])
-
+from midas_loss.official import official_cluster_modes, official_find_modes
 
 def test_read_pass(benchmark, volume, size):
     benchmark(lambda: volume.sum(1))

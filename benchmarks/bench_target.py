@@ -7,22 +7,9 @@ from __future__ import annotations
 
 import pytest
 import torch
-from _volumes import ensemble, noisy_volume
+from _volumes import SIZES, ensemble
 
 from midas_loss import cluster_modes, find_modes
-
-SIZES = {"128x256": (128, 256), "256x512": (256, 512)}
-
-
-@pytest.fixture(scope="module", params=sorted(SIZES))
-def size(request):
-    return request.param
-
-
-@pytest.fixture(scope="module")
-def volume(size):
-    return noisy_volume(1, 192, *SIZES[size])
-
 
 def test_read_pass(benchmark, volume, size):
     benchmark(lambda: volume.sum(1))

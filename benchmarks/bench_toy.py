@@ -8,6 +8,7 @@ import itertools
 
 import pytest
 import torch
+from _train_step import make_step
 
 from midas_loss.toy import SceneConfig, TinyStereoNet, make_pair
 
@@ -33,12 +34,7 @@ def test_bench_train_step_b8_64x128_d48(benchmark, arch: str) -> None:
         left, right = torch.rand(8, 3, 64, 128), torch.rand(8, 3, 64, 128)
         target = torch.randint(0, 44, (8, 1, 64, 128))
 
-        def step() -> None:
-            _, logits = net(left, right, return_logits=True)
-            loss = -torch.log_softmax(logits, 1).gather(1, target).mean()
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
+        step = make_step(net, opt, left, right, target)
 
         step()
         benchmark.pedantic(step, rounds=5, iterations=1)

@@ -10,7 +10,7 @@ warm-up call (numba: loading the compiled kernel from numba's on-disk cache, or 
 one call under ``peak_extra_mib`` (how far the resident size rose above the resident size just
 before the call, the modes already loaded), then the best of ``--repeat`` timed calls. Both
 backends must return the same tensor bit for bit (column ``same``, a SHA-1 of the output).
-``x release`` divides the authors' released clustering time quoted in issue 2 (one thread,
+``x release`` divides the authors' released clustering time (one thread,
 2-core machine: 2.8 s, 13 s, 69 s) by the numba time; the ratio column is torch / numba within
 this run. The header reports the numba kernel's compile time, measured in a child with an
 empty numba cache.

@@ -7,7 +7,7 @@ Variants, each on the same float32 multi-modal volume (three Laplacian modes per
 
 * ``dme``: :func:`midas_loss.estimators.dme` (``check_values=False``).
 * ``straightforward``: the same rule with (D+1)-wide index volumes and a grouped conv1d blur
-  (``bench_estimators.straightforward_dme``), the comparison point of issue 3.
+  (``bench_estimators.straightforward_dme``), the comparison point.
 * ``authors``: the ADL release's ``dominant_modal_estimator``, only when ``MIDAS_ADL`` names a
   checkout (nothing of it is stored in this repository).
 * ``soft_argmin`` and ``argmax`` for scale.

@@ -32,7 +32,7 @@ if ROOT not in sys.path:
 from midas_loss import count_modes, midas_target  # noqa: E402
 from midas_loss.mixture import render_mixture  # noqa: E402
 from midas_loss.toy import SceneConfig, load_motorcycle, make_pair  # noqa: E402
-from midas_loss.toy.pipeline import load_members  # noqa: E402
+from midas_loss.toy.training import load_members  # noqa: E402
 
 
 def volumes(

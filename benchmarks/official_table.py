@@ -1,4 +1,4 @@
-"""Official preset (midas_loss.official.split_cluster) against the authors' release: time and peak memory.
+"""Official preset (midas_loss.official) against the authors' release: time and peak memory.
 
 Inputs are ``benchmarks/_volumes.py`` noisy volumes (1, 192, H, W) (and a 9-member ensemble for
 the clustering). ``paper_*`` rows are the paper preset (``find_modes`` uncapped and with
@@ -53,7 +53,7 @@ def child(kind: str, h: int, w: int, repeat: int, release: str | None) -> dict:
     from _volumes import ensemble, noisy_volume
 
     from midas_loss import cluster_modes, find_modes
-    from midas_loss.official.split_cluster import official_cluster_modes, official_find_modes
+    from midas_loss.official import official_cluster_modes, official_find_modes
 
     rel = release_functions(release)
     if kind in ("sum", "ours_split", "release_split", "paper_split", "paper_split8"):

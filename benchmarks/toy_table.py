@@ -50,6 +50,8 @@ def _worker(args: argparse.Namespace) -> None:
     import torch
 
     torch.set_num_threads(args.threads)
+    from _train_step import make_step
+
     from midas_loss.toy import SceneConfig, TinyStereoNet, make_pair
 
     cfg = SceneConfig(height=args.height, width=args.width, disp_range=(2.0, 44.0))
@@ -68,12 +70,7 @@ def _worker(args: argparse.Namespace) -> None:
         right = torch.rand(8, 3, args.height, args.width, generator=g)
         target = torch.randint(0, 44, (8, 1, args.height, args.width), generator=g)
 
-        def step() -> None:
-            _, logits = net(left, right, return_logits=True)
-            loss = -torch.log_softmax(logits, 1).gather(1, target).mean()
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
+        step = make_step(net, opt, left, right, target)
 
         base = _rss_mb()
         for _ in range(2):

@@ -1,7 +1,7 @@
 """The MIDAS mini-reproduction on a CPU: ensemble -> `midas-loss generate` -> students -> Motorcycle.
 
-    python examples/mini_pipeline.py            # default configuration (<= 30 min on 2 cores)
-    python examples/mini_pipeline.py --quick    # <= 2 min
+    python examples/mini_pipeline.py            # default configuration
+    python examples/mini_pipeline.py --quick    # a short run (running times: docs/mini_pipeline.md)
     python examples/mini_pipeline.py --help     # seeds, steps, workers, ...
 
 The same as ``midas-loss demo``; the code is :mod:`midas_loss.toy.pipeline`. Needs the

@@ -28,15 +28,17 @@ import argparse
 import glob
 import os
 import sys
+from typing import Any
 
 import numpy as np
 import torch
 
 from midas_loss import DEFAULT_MAX_MODES, count_modes, find_modes, midas_target
+from midas_loss.core.masks import valid_disparity
 from midas_loss.losses import LaplacianCE
 from midas_loss.mixture import render_mixture
 from midas_loss.toy import SceneConfig, TinyStereoNet, load_motorcycle, make_pair
-from midas_loss.toy.pipeline import load_members
+from midas_loss.toy.training import load_members
 
 RADIUS, MIN_PTS, LABEL_SCALE = 3.0, 2, 0.8  # MidasTarget's paper defaults
 
@@ -91,9 +93,10 @@ def choose_pixel(
     share = w[0] / w.sum(0).clamp_min(1e-12)
     balance = share * (1 - share)
     has_noise = (w_nf > 0).sum(0) > (w > 0).sum(0)
-    score = torch.where(torch.isfinite(gt) & has_noise, balance, torch.full_like(balance, -1.0))
+    valid = valid_disparity(gt)
+    score = torch.where(valid & has_noise, balance, torch.full_like(balance, -1.0))
     if not bool((score >= 0).any()):  # no noise anywhere: fall back to the most balanced pixel
-        score = torch.where(torch.isfinite(gt), balance, torch.full_like(balance, -1.0))
+        score = torch.where(valid, balance, torch.full_like(balance, -1.0))
     idx = int(score.flatten().argmax())
     return idx // gt.shape[1], idx % gt.shape[1]
 
@@ -217,6 +220,15 @@ def main(argv: list[str] | None = None) -> int:
 
     os.makedirs(args.out, exist_ok=True)
     colors = plt.get_cmap("tab10")
+
+    def save(fig: Any, name: str) -> str:
+        fig.suptitle(f"Motorcycle (half resolution), pixel ({y}, {x})")
+        fig.tight_layout()
+        path = os.path.join(args.out, name)
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+        return path
+
     # Figure 2: member distributions; fused vs uni-modal target.
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(11, 3.8))
     for i, c in enumerate(curves):
@@ -229,11 +241,7 @@ def main(argv: list[str] | None = None) -> int:
     a2.axvline(label, color="k", ls="--", lw=1)
     a2.set(title="target distributions", xlabel="disparity (bins)", ylabel="probability")
     a2.legend(fontsize=8)
-    fig.suptitle(f"Motorcycle (half resolution), pixel ({y}, {x})")
-    fig.tight_layout()
-    p2 = os.path.join(args.out, "target_fig2.png")
-    fig.savefig(p2, dpi=110)
-    plt.close(fig)
+    p2 = save(fig, "target_fig2.png")
 
     # Figure 3: modes in (mu, w), clusters and noise; with and without filtering.
     fig, (b1, b2) = plt.subplots(1, 2, figsize=(11, 3.8))
@@ -273,11 +281,7 @@ def main(argv: list[str] | None = None) -> int:
     b2.axvline(label, color="k", ls="--", lw=1)
     b2.set(title="biased-knowledge filtering", xlabel="disparity (bins)", ylabel="probability")
     b2.legend(fontsize=8)
-    fig.suptitle(f"Motorcycle (half resolution), pixel ({y}, {x})")
-    fig.tight_layout()
-    p3 = os.path.join(args.out, "target_fig3.png")
-    fig.savefig(p3, dpi=110)
-    plt.close(fig)
+    p3 = save(fig, "target_fig3.png")
     print(f"wrote {p2} and {p3}")
     return 0
 

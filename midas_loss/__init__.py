@@ -7,7 +7,6 @@ estimate disparity with :class:`DME`.
 from ._version import __version__
 from .clustering import cluster_modes
 from .estimators import DME, ArgmaxDisparity, SoftArgmin, argmax_disparity, dme, soft_argmin
-from .offline.generate import GenerationSummary, generate_targets
 from .io import StereoTargetDataset, load_target, paired_random_crop, save_target, scale_target
 from .losses import (
     GWCNET_WEIGHTS,
@@ -21,6 +20,8 @@ from .losses import (
 from .metrics import D1, EPE, BadPixelRate, StereoMetrics, bad_pixel_rate, d1, epe
 from .mixture import RenderMixture, laplacian_log_normalizer, render_mixture
 from .modes import count_modes, find_modes
+from .offline.generate import generate_targets
+from .offline.summary import GenerationSummary
 from .presets import PRESETS, Preset, official_label_correction
 from .target import DEFAULT_MAX_MODES, MidasTarget, midas_target
 

@@ -22,8 +22,8 @@ Vectorized: sort the points' mu per pixel, count neighbourhoods with ``searchsor
 cluster starts among the cores with a running maximum, number clusters with a cumulative sum
 and fuse with ``scatter_add``. No per-pixel loops. On float32/float64 CPU tensors with numba
 installed, ``backend="auto"`` runs a compiled per-pixel kernel instead
-(:mod:`midas_loss.kernels.cluster_numba`; 4-7x faster and a tenth of the extra memory on 9 members'
-modes, ``benchmarks/cluster_table.py``), which gives the same result bit for bit.
+(:mod:`midas_loss.kernels.cluster_numba`; faster and with less extra memory, see
+``benchmarks/cluster_table.py``), which gives the same result bit for bit.
 
 With ``min_pts <= 2`` (the paper's 2) every point with a neighbour is a core point, so the
 clusters are the runs of sorted points whose consecutive gaps are ``<= radius`` and no
@@ -40,14 +40,13 @@ import torch
 from torch import Tensor
 
 from .core.checks import check_disparity, check_number, check_optional_int, check_params
+from .core.masks import valid_disparity
+from .core.slots import EMPTY_SLOT, empty_params, pad_slots
+from .kernels import chunks
 from .kernels.runtime import Backend, use_numba
 from .kernels.scan import pack_order_key, running_max, running_min_reversed, unpack_order_index
 
 __all__ = ["cluster_modes"]
-
-#: Point-pixels (B * (N + 1) * rows * W) clustered at once; bounds the extra memory.
-CHUNK_POINTS = 1 << 22
-
 
 def _as_points(modes: Tensor | Sequence[Tensor]) -> Tensor:
     if isinstance(modes, Tensor):
@@ -141,14 +140,13 @@ def cluster_modes(
         from .kernels.cluster_numba import cluster_numba
 
         return cluster_numba(pts.to(dt), disp.to(dt), num_bins, **options)
-    rows = max(1, CHUNK_POINTS // max(1, b_ * (n + 1) * w))
+    rows = chunks.rows_per_chunk(b_ * (n + 1) * w, chunks.CLUSTER_POINTS, h)
     parts = [
-        _cluster_rows(pts[..., r0 : r0 + rows, :].to(dt), disp[:, r0 : r0 + rows].to(dt), num_bins, **options)
-        for r0 in range(0, h, rows)
+        _cluster_rows(pts[..., r0:r1, :].to(dt), disp[:, r0:r1].to(dt), num_bins, **options)
+        for r0, r1 in chunks.row_ranges(h, rows)
     ]
     k_out = max_clusters if max_clusters is not None else max((q.shape[1] for q in parts), default=0)
-    out = torch.zeros(b_, k_out, 3, h, w, dtype=dt, device=pts.device)
-    out[:, :, 2] = 1
+    out = empty_params(b_, k_out, h, w, dtype=dt, device=pts.device)
     r0 = 0
     for q in parts:
         out[:, : q.shape[1], :, r0 : r0 + q.shape[3]] = q
@@ -171,12 +169,12 @@ def _cluster_rows(
     """:func:`cluster_modes` on validated inputs of the compute dtype (one row chunk).
 
     Works in a points-last layout (B, h, W, P): sorting and scanning along a contiguous
-    dimension is about 1.7x faster on CPU than along dim 1 of (B, P, h, W).
+    dimension is faster on CPU than along dim 1 of (B, P, h, W).
     """
     b_, n, _, h, w = pts.shape
     dt = pts.dtype
     dev = pts.device
-    label_ok = torch.isfinite(label) & (label >= 0) & (label < num_bins)
+    label_ok = valid_disparity(label, num_bins, allow_zero=True)
     p = n + 1  # member points, then the label point
 
     last = pts.permute(0, 3, 4, 1, 2)  # (B, h, W, N, 3)
@@ -270,14 +268,10 @@ def _cluster_rows(
     mean_mu = torch.where(is_label_cluster.expand_as(size).gather(-1, order), label.unsqueeze(-1), mean_mu)
     out = torch.stack(
         [
-            torch.where(keep, mean_w, 0),
-            torch.where(keep, mean_mu, 0),
-            torch.where(keep, mean_b, 1),
+            torch.where(keep, mean_w, EMPTY_SLOT[0]),
+            torch.where(keep, mean_mu, EMPTY_SLOT[1]),
+            torch.where(keep, mean_b, EMPTY_SLOT[2]),
         ],
         dim=-1,
     ).permute(0, 3, 4, 1, 2)  # (B, h, W, K', 3) -> (B, K', 3, h, W)
-    if kk < k_out:
-        pad = torch.zeros(b_, k_out - kk, 3, h, w, dtype=dt, device=dev)
-        pad[:, :, 2] = 1
-        out = torch.cat([out, pad], 1)
-    return out
+    return pad_slots(out, k_out)

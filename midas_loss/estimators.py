@@ -22,19 +22,23 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from .kernels import dme as _dme
 from .core.checks import check_volume
+from .core.dtypes import compute_dtype
+from .kernels.dme import dominant_modal_chunked
 
 __all__ = ["DME", "ArgmaxDisparity", "SoftArgmin", "argmax_disparity", "dme", "soft_argmin"]
-
-
-def _compute_dtype(dtype: torch.dtype) -> torch.dtype:
-    return torch.float64 if dtype == torch.float64 else torch.float32
 
 
 def _check_dtype(dtype: torch.dtype | None) -> None:
     if dtype is not None and (not isinstance(dtype, torch.dtype) or not dtype.is_floating_point):
         raise TypeError(f"dtype: expected None or a floating torch.dtype, got {dtype!r}")
+
+
+def _checked(prob: Tensor, check_values: bool, dtype: torch.dtype | None) -> Tensor:
+    """The validated volume (and ``dtype``) of an estimator call."""
+    prob = check_volume("prob", prob, check_values=check_values)
+    _check_dtype(dtype)
+    return prob
 
 
 def soft_argmin(
@@ -57,10 +61,9 @@ def soft_argmin(
         - prob: (B, D, H, W)
         - output: (B, H, W)
     """
-    prob = check_volume("prob", prob, check_values=check_values)
-    _check_dtype(dtype)
+    prob = _checked(prob, check_values, dtype)
     b, d, h, w = prob.shape
-    x = prob.to(_compute_dtype(prob.dtype))
+    x = prob.to(compute_dtype(prob.dtype))
     ramp = torch.arange(d, dtype=x.dtype, device=x.device).view(1, 1, d)
     out = torch.matmul(ramp, x.reshape(b, d, h * w)).reshape(b, h, w)
     return out.to(dtype or prob.dtype)
@@ -75,8 +78,7 @@ def argmax_disparity(
 
     Args:
         prob: Probability volume, non-negative.
-        check_values: Check that ``prob`` is finite and non-negative (one device sync).
-        dtype: Output dtype; default the dtype of ``prob``.
+        check_values, dtype: As in :func:`soft_argmin`.
 
     Returns:
         Disparity in bins (integer values).
@@ -85,8 +87,7 @@ def argmax_disparity(
         - prob: (B, D, H, W)
         - output: (B, H, W)
     """
-    prob = check_volume("prob", prob, check_values=check_values)
-    _check_dtype(dtype)
+    prob = _checked(prob, check_values, dtype)
     return prob.detach().argmax(1).to(dtype or prob.dtype)
 
 
@@ -124,29 +125,36 @@ def dme(prob: Tensor, *, check_values: bool = True, dtype: torch.dtype | None = 
 
     Args:
         prob: Probability volume, non-negative (need not be normalised: the kept mode is).
-        check_values: Check that ``prob`` is finite and non-negative (one device sync).
-        dtype: Output dtype; default the dtype of ``prob``.
+        check_values, dtype: As in :func:`soft_argmin`.
 
     Returns:
-        Disparity in bins.
+        Disparity in bins (the dominant mode's expectation).
 
     Shape:
         - prob: (B, D, H, W)
         - output: (B, H, W)
     """
-    prob = check_volume("prob", prob, check_values=check_values)
-    _check_dtype(dtype)
+    prob = _checked(prob, check_values, dtype)
     b, d, h, w = prob.shape
-    ct = _compute_dtype(prob.dtype)
+    ct = compute_dtype(prob.dtype)
     if d == 1:  # shape-based: a single bin is its own mode, at disparity 0
         out = (prob[:, 0].to(ct) * 0).reshape(b, h, w)
     else:
-        out = _dme.dominant_modal_chunked(prob, ct)
+        out = dominant_modal_chunked(prob, ct)
     return out.to(dtype or prob.dtype)
 
 
 class _Estimator(nn.Module):
-    """Shared module form of the estimators: holds ``check_values`` and ``dtype``."""
+    """Module form of an estimator function: holds its ``check_values`` and ``dtype``.
+
+    Args:
+        check_values: Check that the volume is finite and non-negative (one device sync).
+        dtype: Output dtype; default the volume's dtype.
+
+    Shape:
+        - input: (B, D, H, W)
+        - output: (B, H, W)
+    """
 
     def __init__(self, *, check_values: bool = True, dtype: torch.dtype | None = None) -> None:
         super().__init__()
@@ -162,45 +170,21 @@ class _Estimator(nn.Module):
 
 
 class SoftArgmin(_Estimator):
-    """Module form of :func:`soft_argmin`.
-
-    Args:
-        check_values: Check that the volume is finite and non-negative (one device sync).
-        dtype: Output dtype; default the volume's dtype.
-
-    Shape:
-        - input: (B, D, H, W)
-        - output: (B, H, W)
-    """
+    """Module form of :func:`soft_argmin`: ``check_values`` and ``dtype`` as there,
+    (B, D, H, W) -> (B, H, W)."""
 
     _estimate = staticmethod(soft_argmin)
 
 
 class ArgmaxDisparity(_Estimator):
-    """Module form of :func:`argmax_disparity`.
-
-    Args:
-        check_values: Check that the volume is finite and non-negative (one device sync).
-        dtype: Output dtype; default the volume's dtype.
-
-    Shape:
-        - input: (B, D, H, W)
-        - output: (B, H, W)
-    """
+    """Module form of :func:`argmax_disparity`: ``check_values`` and ``dtype`` as there,
+    (B, D, H, W) -> (B, H, W)."""
 
     _estimate = staticmethod(argmax_disparity)
 
 
 class DME(_Estimator):
-    """Module form of :func:`dme`, the dominant-modal estimator of ADL (CVPR 2024).
-
-    Args:
-        check_values: Check that the volume is finite and non-negative (one device sync).
-        dtype: Output dtype; default the volume's dtype.
-
-    Shape:
-        - input: (B, D, H, W)
-        - output: (B, H, W)
-    """
+    """Module form of :func:`dme`, the dominant-modal estimator of ADL (CVPR 2024):
+    ``check_values`` and ``dtype`` as there, (B, D, H, W) -> (B, H, W)."""
 
     _estimate = staticmethod(dme)

@@ -23,7 +23,7 @@ backward: it saves only per-pixel coefficients (3 x B*K*H*W) and the valid mask 
 predictions the caller holds, and its work space is a few row chunks (``chunk_elements``,
 :func:`midas_loss.mixture.default_chunk_elements`), never the (B, K, D, H, W) tensor. On CPU
 the chunks are spread over ``torch.get_num_threads()`` worker threads (see
-:func:`midas_loss.mixture._for_chunks`); the result does not depend on the thread count.
+:func:`midas_loss.kernels.render.for_chunks`); the result does not depend on the thread count.
 
 Numerics: computed in float32 (float64 for float64 inputs) whatever the prediction's dtype, so
 fp16 and bf16 predictions work; probabilities are clamped at ``torch.finfo(pred.dtype).tiny``
@@ -40,28 +40,27 @@ gets one).
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Any
 
 import torch
 from torch import Tensor, nn
 
 from .core.checks import (
-    _shape,
     check_choice,
     check_disparity,
-    check_floating,
-    check_length,
-    check_logits,
     check_mask,
     check_number,
-    check_params,
+    check_predictions,
     check_same_device,
-    check_tensor,
-    check_volume,
+    check_target,
+    check_weights,
 )
+from .core.dtypes import compute_dtype
+from .core.masks import valid_disparity
 from .kernels.mixture_ce import MixtureCE
-from .mixture import MIN_SCALE, _compute_dtype, _mixture_coefficients, default_chunk_elements
-from .presets import PRESETS, official_label_correction
+from .kernels.render import mixture_coefficients
+from .mixture import MIN_SCALE, default_chunk_elements
+from .official import OFFICIAL_SUM_ATOL, official_loss_target
+from .presets import PRESETS
 
 __all__ = [
     "GWCNET_WEIGHTS",
@@ -84,56 +83,6 @@ PCWNET_WEIGHTS: tuple[float, ...] = (0.5, 0.5, 0.5, 0.7, 1.0)
 
 REDUCTIONS: tuple[str, ...] = ("mean", "sum", "none")
 
-#: Tolerance of the official preset's "target sums to 1" test (``torch.isclose(.., atol=1e-3)``).
-OFFICIAL_SUM_ATOL: float = 1e-3
-_OFFICIAL_SUM_RTOL = 1e-5  # torch.isclose's default, which the release uses
-#: The release divides the mixture by its sum clamped to this range before its test.
-_OFFICIAL_NORM_RANGE = (1e-3, 1e3)
-
-
-def _predictions(pred: Any, from_logits: bool, num_bins: int | None) -> list[Tensor]:
-    """``pred`` as a non-empty list of (B, D, H, W) volumes of one shape and device."""
-    if isinstance(pred, Tensor):
-        items, names = [pred], ["pred"]
-    elif isinstance(pred, Sequence) and not isinstance(pred, (str, bytes)):
-        items = list(pred)
-        names = [f"pred[{i}]" for i in range(len(items))]
-        if not items:
-            raise ValueError(
-                "pred: expected a volume (B, D, H, W) or a non-empty sequence of them, got an empty sequence"
-            )
-    else:
-        raise TypeError(
-            f"pred: expected a torch.Tensor (B, D, H, W) or a sequence of them, got {type(pred).__name__}"
-        )
-    check = check_logits if from_logits else check_volume
-    for name, p in zip(names, items, strict=True):
-        check(name, p, check_values=False)
-    first = items[0]
-    if num_bins is not None and first.shape[1] != num_bins:
-        raise ValueError(
-            f"{names[0]}: expected D = num_bins = {num_bins} bins in dim 1 of (B, D, H, W), "
-            f"got shape {_shape(first)}"
-        )
-    for name, p in zip(names[1:], items[1:], strict=True):
-        if p.shape != first.shape:
-            raise ValueError(
-                f"{name}: expected the shape of {names[0]}, (B, D, H, W) = {_shape(first)}, got {_shape(p)}"
-            )
-    check_same_device(names, items)
-    return items
-
-
-def _weights(weights: Any, n: int) -> list[float]:
-    if weights is None:
-        return [1.0] * n
-    if isinstance(weights, (str, bytes)) or not isinstance(weights, Sequence):
-        raise TypeError(
-            f"weights: expected a sequence of numbers (one per prediction), got {type(weights).__name__}"
-        )
-    check_length("weights", weights, n, "prediction in pred")
-    return [float(check_number(f"weights[{i}]", x)) for i, x in enumerate(weights)]
-
 
 def _reduce(maps: Tensor, weights: list[float], valid: Tensor, reduction: str) -> Tensor:
     """Combine the (N, B, H, W) CE maps with the per-output weights and reduce."""
@@ -150,38 +99,20 @@ def _reduce(maps: Tensor, weights: list[float], valid: Tensor, reduction: str) -
     return total / count
 
 
-def _official_sum_ok(total: Tensor) -> Tensor:
-    """The release's ``isclose(target.sum(D), 1, atol=1e-3)`` for a mixture of total weight
-    ``total``, which the release divides by ``total.clamp(1e-3, 1e3)``."""
-    s = total / total.clamp(*_OFFICIAL_NORM_RANGE)
-    return torch.isclose(s, torch.ones_like(s), rtol=_OFFICIAL_SUM_RTOL, atol=OFFICIAL_SUM_ATOL)
-
-
-def _disp_ok(disp: Tensor, num_bins: int, preset: str, cdtype: torch.dtype) -> Tensor:
-    dd = disp.to(cdtype)
-    if preset == "official":
-        return (dd > 0) & (dd <= num_bins - 1)  # NaN compares false
-    return torch.isfinite(dd) & (dd > 0) & (dd < num_bins)
-
-
-def _run(
-    preds: list[Tensor],
-    *,
-    coeffs: tuple[Tensor, Tensor, Tensor] | None,
-    dense: Tensor | None,
-    valid: Tensor,
-    weights: list[float],
-    from_logits: bool,
-    reduction: str,
-    cdtype: torch.dtype,
-    chunk_elements: int,
-) -> Tensor:
-    num_bins = preds[0].shape[1]
-    mu_c, inv_b, log_c = coeffs if coeffs is not None else (None, None, None)
-    maps = MixtureCE.apply(
-        mu_c, inv_b, log_c, dense, valid, from_logits, chunk_elements, num_bins, cdtype, *preds
-    )
-    return _reduce(maps, weights, valid, reduction)
+def _paper_target(
+    target: Tensor, disp: Tensor | None, num_bins: int, min_scale: float, dtype: torch.dtype
+) -> tuple[tuple[Tensor, Tensor, Tensor] | None, Tensor]:
+    """Rendering coefficients (None for a dense target) and valid pixels, preset ``"paper"``."""
+    if target.dim() == 5:
+        mu_c, inv_b, log_c, total = mixture_coefficients(target, num_bins, min_scale, dtype)
+        coeffs: tuple[Tensor, Tensor, Tensor] | None = (mu_c, inv_b, log_c)
+        valid = total > 0
+    else:
+        coeffs = None
+        valid = target.to(dtype).sum(1) > 0
+    if disp is not None:
+        valid = valid & valid_disparity(disp.to(dtype), num_bins)
+    return coeffs, valid
 
 
 def mixture_laplacian_ce(
@@ -209,18 +140,14 @@ def mixture_laplacian_ce(
     * ``preset="paper"``: ``disp`` finite and ``0 < disp < D`` (strict; skipped when
       ``disp`` is None), the target has weight (a slot with finite ``w > 0``, mu, b; for a dense
       target ``sum_d t_d > 0``), and ``valid_mask`` true where given.
-    * ``preset="official"`` (the authors' release, ``train.py``): the parameters first go
-      through :func:`midas_loss.presets.official_label_correction` (slot 0 gets
-      ``w0 = max(w0, sum of other w)``, ``mu0 = disp``, ``b0`` re-centred on 0.8 and clamped to
-      [0.6, 1.0]); the release then divides the mixture by its total weight clamped to
-      [1e-3, 1e3] and keeps pixels with ``0 < disp <= D - 1`` whose target sums to 1
-      (``isclose(sum, 1, atol=1e-3)``), which is applied here exactly (the sum from the closed
-      form, equal to the dense sum up to float rounding), together with ``valid_mask``. ``disp``
-      is required. A dense target is used as given (no correction) under the same rule. The
-      mean is over the valid pixels, which is the release's ``mask.sum() / 192`` at D = 192.
-      Deliberate difference: probabilities are clamped at ``finfo(dtype).tiny`` instead of the
-      release's ``log(p + 1e-30)`` (the same in float32 for ``p > ~2e-23``; the release's form
-      is ``log(0)`` in float16).
+    * ``preset="official"`` (the authors' release, ``train.py``; :mod:`midas_loss.official.loss`):
+      slot 0 is corrected by :func:`midas_loss.official_label_correction`, the mixture is
+      divided by its total weight clamped to [1e-3, 1e3], and the pixels kept are those with
+      ``0 < disp <= D - 1`` whose target sums to 1 (``isclose(sum, 1, atol=1e-3)``), and
+      ``valid_mask`` true where given. ``disp`` is required; a dense target is used as given
+      under the same rule. The mean over the valid pixels is the release's ``mask.sum() / 192``
+      at D = 192. Deliberate difference: probabilities are clamped at ``finfo(dtype).tiny``
+      instead of the release's ``log(p + 1e-30)`` (``log(0)`` in float16).
 
     Args:
         pred: Probabilities (B, D, H, W), or logits with ``from_logits=True``, or a sequence of
@@ -252,8 +179,8 @@ def mixture_laplacian_ce(
     """
     if num_bins is not None:
         num_bins = int(check_number("num_bins", num_bins, minimum=1, integer=True))
-    preds = _predictions(pred, bool(from_logits), num_bins)
-    wts = _weights(weights, len(preds))
+    preds = check_predictions(pred, bool(from_logits), num_bins)
+    wts = check_weights(weights, len(preds))
     check_choice("reduction", reduction, REDUCTIONS)
     check_choice("preset", preset, PRESETS)
     check_number("min_scale", min_scale, minimum=0.0, strict_min=True)
@@ -262,24 +189,7 @@ def mixture_laplacian_ce(
     check_number("chunk_elements", chunk_elements, minimum=1, integer=True)
     b_, d, h, w = preds[0].shape
 
-    target = check_floating("target", check_tensor("target", target))
-    if target.dim() not in (4, 5):
-        raise ValueError(
-            "target: expected mode parameters (B, K, 3, H, W) or a dense distribution "
-            f"(B, D, H, W), got shape {_shape(target)}"
-        )
-    if target.dim() == 5:
-        check_params("target", target)
-        if (target.shape[0], target.shape[3], target.shape[4]) != (b_, h, w):
-            raise ValueError(
-                f"target: expected mode parameters (B, K, 3, H, W) with (B, H, W) = {(b_, h, w)} "
-                f"as in pred, got shape {_shape(target)}"
-            )
-    elif tuple(target.shape) != (b_, d, h, w):
-        raise ValueError(
-            f"target: expected a dense distribution of the shape of pred, (B, D, H, W) = "
-            f"{(b_, d, h, w)}, got shape {_shape(target)}"
-        )
+    target = check_target(target, (b_, d, h, w))
     tensors, names = [preds[0], target], ["pred", "target"]
     if disp is not None:
         disp = check_disparity("disp", disp, b_, h, w)
@@ -295,43 +205,20 @@ def mixture_laplacian_ce(
         names.append("valid_mask")
     check_same_device(names, tensors)
 
-    cdtype = _compute_dtype(*preds, target)
-    coeffs = None
-    dense = None
+    cdtype = compute_dtype(*(p.dtype for p in preds), target.dtype)
     with torch.no_grad():
-        if target.dim() == 5:
-            params = target.detach()
-            if preset == "official":
-                params = official_label_correction(params.to(cdtype), disp)
-                total = _mixture_coefficients(params, d, min_scale, cdtype)[3]
-                norm = total.clamp(*_OFFICIAL_NORM_RANGE)
-                mu_c, inv_b, log_c, _ = _mixture_coefficients(params, d, min_scale, cdtype, norm)
-                has_target = _official_sum_ok(total)
-            else:
-                mu_c, inv_b, log_c, total = _mixture_coefficients(params, d, min_scale, cdtype)
-                has_target = total > 0
-            coeffs = (mu_c, inv_b, log_c)
+        if preset == "official":
+            coeffs, valid = official_loss_target(target.detach(), disp, d, min_scale, cdtype)
         else:
-            t_sum = target.detach().to(cdtype).sum(1)
-            has_target = _official_sum_ok(t_sum) if preset == "official" else t_sum > 0
-        valid = has_target
-        if disp is not None:
-            valid = valid & _disp_ok(disp, d, preset, cdtype)
+            coeffs, valid = _paper_target(target.detach(), disp, d, min_scale, cdtype)
         if valid_mask is not None:
             valid = valid & valid_mask
-    if target.dim() == 4:
-        dense = target
-    return _run(
-        preds,
-        coeffs=coeffs,
-        dense=dense,
-        valid=valid,
-        weights=wts,
-        from_logits=bool(from_logits),
-        reduction=reduction,
-        cdtype=cdtype,
-        chunk_elements=int(chunk_elements),
+    dense = target if target.dim() == 4 else None
+    mu_c, inv_b, log_c = coeffs if coeffs is not None else (None, None, None)
+    maps = MixtureCE.apply(
+        mu_c, inv_b, log_c, dense, valid, bool(from_logits), int(chunk_elements), d, cdtype, *preds
     )
+    return _reduce(maps, wts, valid, reduction)
 
 
 def laplacian_ce(
@@ -368,11 +255,11 @@ def laplacian_ce(
     if num_bins is not None:
         num_bins = int(check_number("num_bins", num_bins, minimum=1, integer=True))
     scale = float(check_number("scale", scale, minimum=0.0, strict_min=True))
-    preds = _predictions(pred, bool(from_logits), num_bins)
+    preds = check_predictions(pred, bool(from_logits), num_bins)
     b_, _d, h, w = preds[0].shape
     disp = check_disparity("disp", disp, b_, h, w)
     finite = torch.isfinite(disp)
-    cdtype = _compute_dtype(*preds, disp)
+    cdtype = compute_dtype(*(p.dtype for p in preds), disp.dtype)
     dd = torch.where(
         finite, disp.detach(), torch.zeros((), dtype=disp.dtype, device=disp.device)
     ).to(cdtype)

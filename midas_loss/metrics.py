@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from typing import Literal
+from typing import Any, Literal
 
 import torch
 from torch import Tensor, nn
@@ -37,6 +37,8 @@ from .core.checks import (
     check_rank,
     check_same_device,
 )
+from .core.dtypes import compute_dtype
+from .core.masks import valid_disparity
 
 __all__ = [
     "D1",
@@ -92,9 +94,7 @@ def valid_pixels(
 
 
 def _valid(disp: Tensor, valid_mask: Tensor | None, max_disp: float | None) -> Tensor:
-    valid = torch.isfinite(disp) & (disp > 0)
-    if max_disp is not None:
-        valid &= disp < max_disp
+    valid = valid_disparity(disp, max_disp)
     if valid_mask is not None:
         check_mask("valid_mask", valid_mask, *disp.shape)
         check_same_device(("disp", "valid_mask"), (disp, valid_mask))
@@ -111,19 +111,41 @@ def _prepare(
     check_same_device(("pred", "disp"), (pred, disp))
     max_disp = _check_max_disp(max_disp)
     valid = _valid(disp, valid_mask, max_disp)
-    ct = torch.float64 if torch.float64 in (pred.dtype, disp.dtype) else torch.float32
+    ct = compute_dtype(pred.dtype, disp.dtype)
     gt = disp.to(ct)
     err = (pred.to(ct) - gt).abs()
     return err, gt, valid
 
 
+def _bad_percent(err: Tensor, threshold: float) -> Tensor:
+    """100 where the error exceeds ``threshold`` (NaN errors count as bad), else 0."""
+    return (~(err <= threshold)).to(err.dtype) * 100
+
+
+def _d1_percent(err: Tensor, gt: Tensor) -> Tensor:
+    """100 where KITTI's outlier rule holds (error > 3 px and > 5 % of ``gt``), else 0."""
+    outlier = ~((err <= _D1_PIXELS) | (err <= _D1_RELATIVE * gt.abs()))
+    return outlier.to(err.dtype) * 100
+
+
+def _image_sums(per_pixel: Tensor, valid: Tensor) -> tuple[Tensor, Tensor]:
+    """Per-image sums of ``per_pixel`` over the valid pixels, and the valid-pixel counts.
+
+    ``torch.where``, not a product: a non-finite value at an invalid pixel must not leak in.
+
+    Shape:
+        - per_pixel: (..., B, H, W)
+        - valid: (B, H, W)
+        - output: sums (..., B) in the dtype of ``per_pixel``, counts (B,) int64
+    """
+    zero = torch.zeros((), dtype=per_pixel.dtype, device=per_pixel.device)
+    return torch.where(valid, per_pixel, zero).sum((-2, -1)), valid.sum((1, 2))
+
+
 def _reduce(per_pixel: Tensor, valid: Tensor, reduction: str) -> Tensor:
     """Mean of ``per_pixel`` over valid pixels, per ``reduction``; NaN for empty sets."""
-    # where, not multiplication: a non-finite value at an invalid pixel must not leak in.
-    zero = torch.zeros((), dtype=per_pixel.dtype, device=per_pixel.device)
-    values = torch.where(valid, per_pixel, zero)
-    sums = values.sum((1, 2))  # (B,)
-    counts = valid.sum((1, 2)).to(per_pixel.dtype)  # (B,)
+    sums, counts = _image_sums(per_pixel, valid)
+    counts = counts.to(per_pixel.dtype)
     nan = torch.full((), math.nan, dtype=per_pixel.dtype, device=per_pixel.device)
     if reduction == "pixels":
         total = counts.sum()
@@ -178,13 +200,9 @@ def bad_pixel_rate(
     """Percentage of valid pixels whose absolute error exceeds ``threshold`` (strictly).
 
     Args:
-        pred: Predicted disparity.
-        disp: Ground-truth disparity; invalid where not finite or <= 0.
+        pred, disp, valid_mask, max_disp, reduction: As in :func:`epe`.
         threshold: Error threshold in pixels, >= 0 (3 for KITTI, 2 for Middlebury half
             resolution, 1 for ETH3D in the paper).
-        valid_mask: Optional boolean mask of pixels to evaluate.
-        max_disp: Optional exclusive upper bound on ``disp`` for a pixel to count.
-        reduction: ``"pixels"``, ``"images"`` or ``"none"`` (see the module docstring).
 
     Returns:
         The rate in percent; NaN when there is no valid pixel.
@@ -196,8 +214,7 @@ def bad_pixel_rate(
     threshold = float(check_number("threshold", threshold, minimum=0.0))
     check_choice("reduction", reduction, REDUCTIONS)
     err, _gt, valid = _prepare(pred, disp, valid_mask, max_disp)
-    bad = ~(err <= threshold)  # NaN errors count as bad
-    return _reduce(bad.to(err.dtype) * 100, valid, reduction)
+    return _reduce(_bad_percent(err, threshold), valid, reduction)
 
 
 def d1(
@@ -211,14 +228,11 @@ def d1(
     """KITTI's D1: percentage of valid pixels with error > 3 px *and* > 5 % of ``disp``.
 
     Args:
-        pred: Predicted disparity.
-        disp: Ground-truth disparity; invalid where not finite or <= 0.
-        valid_mask: Optional boolean mask of pixels to evaluate.
-        max_disp: Optional exclusive upper bound on ``disp`` for a pixel to count.
+        pred, disp, valid_mask, max_disp: As in :func:`epe`.
         reduction: ``"pixels"``, ``"images"`` (the KITTI protocol) or ``"none"``.
 
     Returns:
-        The rate in percent; NaN when there is no valid pixel.
+        The D1 rate in percent; NaN when there is no valid pixel.
 
     Shape:
         - pred, disp, valid_mask: (B, H, W)
@@ -226,22 +240,27 @@ def d1(
     """
     check_choice("reduction", reduction, REDUCTIONS)
     err, gt, valid = _prepare(pred, disp, valid_mask, max_disp)
-    return _reduce(_d1_outliers(err, gt).to(err.dtype) * 100, valid, reduction)
-
-
-def _d1_outliers(err: Tensor, gt: Tensor) -> Tensor:
-    return ~((err <= _D1_PIXELS) | (err <= _D1_RELATIVE * gt.abs()))
+    return _reduce(_d1_percent(err, gt), valid, reduction)
 
 
 class _Metric(nn.Module):
-    """Shared module form of the metrics: holds ``max_disp`` and ``reduction``."""
+    """Module form of a metric function: holds ``max_disp`` and ``reduction``.
+
+    Args:
+        max_disp: Optional exclusive upper bound on the ground truth for a pixel to count.
+        reduction: ``"pixels"``, ``"images"`` or ``"none"``.
+
+    Shape:
+        - pred, disp, valid_mask: (B, H, W)
+        - output: () or (B,)
+    """
 
     def __init__(self, *, max_disp: float | None = None, reduction: Reduction = "pixels") -> None:
         super().__init__()
         self.max_disp = _check_max_disp(max_disp)
         self.reduction = check_choice("reduction", reduction, REDUCTIONS)
 
-    def _metric(self, pred: Tensor, disp: Tensor, valid_mask: Tensor | None, **kw) -> Tensor:
+    def _metric(self, pred: Tensor, disp: Tensor, valid_mask: Tensor | None, **kw: Any) -> Tensor:
         raise NotImplementedError  # pragma: no cover - each subclass names its function
 
     def forward(self, pred: Tensor, disp: Tensor, valid_mask: Tensor | None = None) -> Tensor:
@@ -249,32 +268,15 @@ class _Metric(nn.Module):
 
 
 class EPE(_Metric):
-    """Module form of :func:`epe`.
-
-    Args:
-        max_disp: Optional exclusive upper bound on the ground truth for a pixel to count.
-        reduction: ``"pixels"``, ``"images"`` or ``"none"``.
-
-    Shape:
-        - pred, disp, valid_mask: (B, H, W)
-        - output: () or (B,)
-    """
+    """Module form of :func:`epe`: ``max_disp`` and ``reduction`` as there,
+    (B, H, W) -> () or (B,)."""
 
     _metric = staticmethod(epe)
 
 
 class BadPixelRate(_Metric):
-    """Module form of :func:`bad_pixel_rate`.
-
-    Args:
-        threshold: Error threshold in pixels, >= 0.
-        max_disp: Optional exclusive upper bound on the ground truth for a pixel to count.
-        reduction: ``"pixels"``, ``"images"`` or ``"none"``.
-
-    Shape:
-        - pred, disp, valid_mask: (B, H, W)
-        - output: () or (B,)
-    """
+    """Module form of :func:`bad_pixel_rate`: ``threshold`` (>= 0, in pixels), ``max_disp`` and
+    ``reduction`` as there, (B, H, W) -> () or (B,)."""
 
     def __init__(
         self, threshold: float, *, max_disp: float | None = None, reduction: Reduction = "pixels"
@@ -282,21 +284,13 @@ class BadPixelRate(_Metric):
         super().__init__(max_disp=max_disp, reduction=reduction)
         self.threshold = float(check_number("threshold", threshold, minimum=0.0))
 
-    def _metric(self, pred: Tensor, disp: Tensor, valid_mask: Tensor | None, **kw) -> Tensor:
+    def _metric(self, pred: Tensor, disp: Tensor, valid_mask: Tensor | None, **kw: Any) -> Tensor:
         return bad_pixel_rate(pred, disp, self.threshold, valid_mask, **kw)
 
 
 class D1(_Metric):
-    """Module form of :func:`d1`.
-
-    Args:
-        max_disp: Optional exclusive upper bound on the ground truth for a pixel to count.
-        reduction: ``"pixels"``, ``"images"`` or ``"none"``.
-
-    Shape:
-        - pred, disp, valid_mask: (B, H, W)
-        - output: () or (B,)
-    """
+    """Module form of :func:`d1`: ``max_disp`` and ``reduction`` as there,
+    (B, H, W) -> () or (B,)."""
 
     _metric = staticmethod(d1)
 
@@ -362,13 +356,8 @@ class StereoMetrics:
             valid_mask: Optional boolean mask of pixels to evaluate.
         """
         err, gt, valid = _prepare(pred, disp, valid_mask, self.max_disp)
-        per_pixel = [err]
-        per_pixel += [(~(err <= t)).to(err.dtype) * 100 for t in self.thresholds]
-        per_pixel.append(_d1_outliers(err, gt).to(err.dtype) * 100)
-        stack = torch.stack(per_pixel)  # (M, B, H, W)
-        zero = torch.zeros((), dtype=stack.dtype, device=stack.device)
-        sums = torch.where(valid, stack, zero).sum((2, 3))  # (M, B)
-        counts = valid.sum((1, 2))  # (B,)
+        per_pixel = [err, *(_bad_percent(err, t) for t in self.thresholds), _d1_percent(err, gt)]
+        sums, counts = _image_sums(torch.stack(per_pixel), valid)  # (M, B), (B,)
         acc = torch.float32 if err.device.type == "mps" else torch.float64
         sums = sums.to(acc)
         has = counts > 0

@@ -52,9 +52,11 @@ import torch
 from torch import Tensor
 
 from .core.checks import check_number, check_optional_int, check_volume
+from .core.dtypes import index_dtype
+from .core.slots import EMPTY_SLOT, empty_params, pad_slots
+from .kernels import chunks
 from .kernels.runtime import Backend, use_numba
 from .kernels.scan import (
-    index_dtype,
     pack_order_key,
     running_max,
     running_min_reversed,
@@ -62,10 +64,6 @@ from .kernels.scan import (
 )
 
 __all__ = ["count_modes", "find_modes"]
-
-#: Elements of the volume processed at once; bounds the extra memory of ``find_modes``.
-CHUNK_ELEMENTS = 1 << 21
-
 
 def _edges(x: Tensor, sigma: float) -> tuple[Tensor, Tensor]:
     """Ascending / descending edge flags (B, D-1, h, W) in the input dtype's arithmetic."""
@@ -81,19 +79,11 @@ def _peaks(x: Tensor, asc: Tensor, desc: Tensor, eps: float) -> Tensor:
     return peak
 
 
-#: The torch code splits every volume into at least this many row chunks (see _row_chunks):
-#: measured at 1 x 192 x 128 x 256 (24 MB), 4 chunks took 91 / 107 MB of extra memory (K = 8 /
-#: all modes, 3.8x / 4.5x the input), 8 chunks 56 / 63 MB (2.3x / 2.6x) for 13% more time.
-MIN_CHUNKS = 8
-
-
 def _row_chunks(b: int, d: int, h: int, w: int) -> list[tuple[int, int]]:
-    # At most CHUNK_ELEMENTS, and at most 1 / MIN_CHUNKS of the volume: the work space is about
-    # 35 bytes per chunk element (~9 float32 elements), so the extra memory stays within ~2.5x
-    # the input on small volumes.
-    budget = min(CHUNK_ELEMENTS, max(b * d * w, (b * d * h * w) // MIN_CHUNKS))
-    rows = max(1, budget // max(1, b * d * w))
-    return [(r, min(h, r + rows)) for r in range(0, h, rows)]
+    """Row ranges of at most :data:`~midas_loss.kernels.chunks.MODES_ELEMENTS` volume elements
+    and at most 1 / :data:`~midas_loss.kernels.chunks.MODES_MIN_CHUNKS` of the volume."""
+    budget = min(chunks.MODES_ELEMENTS, max(b * d * w, (b * d * h * w) // chunks.MODES_MIN_CHUNKS))
+    return chunks.row_ranges(h, chunks.rows_per_chunk(b * d * w, budget, h))
 
 
 def _order_peaks(x: Tensor, peak: Tensor, k: int) -> tuple[Tensor, Tensor]:
@@ -126,7 +116,7 @@ def _chunk_modes(x: Tensor, eps: float, sigma: float, k: int | None) -> Tensor:
     if k is None:
         k = int(peak.sum(1).amax()) if peak.numel() else 0
     if k == 0:
-        return _empty_params(b, 0, h, w, x.device, out_dtype)
+        return empty_params(b, 0, h, w, dtype=out_dtype, device=x.device)
 
     # Hill ends: last bin <= i that starts an ascending run, first bin >= i that ends a
     # descending run.
@@ -174,9 +164,9 @@ def _chunk_modes(x: Tensor, eps: float, sigma: float, k: int | None) -> Tensor:
 
     params = torch.stack(
         [
-            torch.where(valid, w0, torch.zeros_like(w0)),
-            torch.where(valid, mu, torch.zeros_like(mu)),
-            torch.where(valid, scale, torch.ones_like(scale)),
+            torch.where(valid, w0, EMPTY_SLOT[0]),
+            torch.where(valid, mu, EMPTY_SLOT[1]),
+            torch.where(valid, scale, EMPTY_SLOT[2]),
         ],
         dim=2,
     )
@@ -196,19 +186,13 @@ def _prefix_sums(x: Tensor) -> tuple[Tensor, Tensor]:
     s[0, :, 1:] = x
     torch.mul(s[0, :, 1:], torch.arange(d, device=x.device, dtype=torch.float64).view(1, d, 1, 1), out=s[1, :, 1:])
     if x.device.type == "cpu":
-        # ATen's CPU cumsum along a middle dimension runs ~4x slower than adding the (h, W)
-        # planes one bin at a time (a loop over the shape, not over data).
+        # ATen's CPU cumsum along a middle dimension is slower than adding the (h, W) planes
+        # one bin at a time (a loop over the shape, not over data).
         for i in range(2, d + 1):
             s[:, :, i] += s[:, :, i - 1]
     else:
         torch.cumsum(s, 2, out=s)
     return s[0], s[1]
-
-
-def _empty_params(b: int, k: int, h: int, w: int, device: torch.device, dtype: torch.dtype) -> Tensor:
-    out = torch.zeros(b, k, 3, h, w, device=device, dtype=dtype)
-    out[:, :, 2] = 1
-    return out
 
 
 def _check_thresholds(eps: float, sigma: float) -> None:
@@ -228,9 +212,9 @@ def find_modes(
     """Separate each pixel's distribution into modes (Algorithm 1 of MIDAS).
 
     Exactly the paper's loop (see the module docstring), vectorized over all pixels and
-    processed in row chunks of about :data:`CHUNK_ELEMENTS` volume elements; or, on a CPU
-    with numba installed, a compiled kernel over blocks of pixels (the same rules; 7-10x
-    faster, and no work space beyond the output and per-row scratch).
+    processed in row chunks of about :data:`midas_loss.kernels.chunks.MODES_ELEMENTS` volume
+    elements; or, on a CPU with numba installed, a compiled kernel over blocks of pixels (the
+    same rules, faster, and no work space beyond the output and per-row scratch).
 
     Args:
         prob: Probability volume over disparity bins d = 0..D-1. It need not be normalised;
@@ -279,15 +263,9 @@ def find_modes(
     parts = [_chunk_modes(prob[:, :, r0:r1], eps, sigma, max_modes) for r0, r1 in _row_chunks(b, d, h, w)]
     out_dtype = torch.promote_types(prob.dtype, torch.float32)
     if not parts:
-        return _empty_params(b, max_modes or 0, h, w, prob.device, out_dtype)
+        return empty_params(b, max_modes or 0, h, w, dtype=out_dtype, device=prob.device)
     k = max(p.shape[1] for p in parts)
-    padded = [
-        torch.cat([p, _empty_params(b, k - p.shape[1], p.shape[3], w, prob.device, out_dtype)], 1)
-        if p.shape[1] < k
-        else p
-        for p in parts
-    ]
-    return torch.cat(padded, dim=3)
+    return torch.cat([pad_slots(p, k) for p in parts], dim=3)
 
 
 def count_modes(

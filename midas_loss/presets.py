@@ -7,82 +7,16 @@ Two presets exist:
 * ``"official"``: what the authors' released code (xxxupeng/MIDAS at 98b5a0f, ``generation.py``
   and ``train.py``) computes, for users who want to reproduce its numbers. Its stored parameters
   keep the fused mu of the label cluster; at training time the release corrects slot 0 with
-  :func:`official_label_correction` before rendering.
+  :func:`official_label_correction` (:mod:`midas_loss.official.correction`) before rendering.
 """
 
 from __future__ import annotations
 
 from typing import Literal
 
-import torch
-from torch import Tensor
-
-from .core.checks import check_disparity, check_number, check_params
+from .official.correction import official_label_correction
 
 __all__ = ["PRESETS", "Preset", "official_label_correction"]
 
 Preset = Literal["paper", "official"]
 PRESETS: tuple[str, ...] = ("paper", "official")
-
-
-def official_label_correction(
-    params: Tensor,
-    disp: Tensor,
-    *,
-    label_scale: float | None = None,
-    scale_range: tuple[float, float] = (0.6, 1.0),
-) -> Tensor:
-    """Training-time correction of the label cluster (slot 0), as the authors' release applies it.
-
-    With ``w``, ``mu``, ``b`` the channels of slot 0 and ``others`` the summed weight of slots
-    1..K-1 (``mode_correction`` in the release's ``train.py``)::
-
-        w0  = max(w0, others)
-        mu0 = disp
-        b0  = clamp(b0 - mean(b0) + centre, *scale_range)
-
-    where ``mean(b0)`` is taken over the whole batch tensor (every pixel of every image, valid
-    or not), as in the release, and ``centre`` is the midpoint of ``scale_range``
-    (``(0.6 + 1.0) / 2 = 0.8``, which equals the paper's label scale) unless ``label_scale``
-    is given. The mean is reduced in float32 or wider.
-
-    Deviation from the release: pixels whose ``disp`` is not finite get ``w0 = 0`` and
-    ``mu0 = 0`` (the release writes the NaN/inf label into mu0, which renders NaN); they are
-    masked in the loss anyway.
-
-    Args:
-        params: Mode parameters, label cluster in slot 0.
-        disp: Ground-truth disparity.
-        label_scale: Centre of the corrected scales; ``None`` (default) uses the midpoint of
-            ``scale_range``, as the release does.
-        scale_range: Bounds (low, high) of the corrected b0.
-
-    Returns:
-        Corrected parameters, a new tensor (the input is not modified).
-
-    Shape:
-        - params: (B, K, 3, H, W)
-        - disp: (B, H, W)
-        - output: (B, K, 3, H, W)
-    """
-    params = check_params("params", params)
-    b_, _k, _, h, w = params.shape
-    disp = check_disparity("disp", disp, b_, h, w)
-    low, high = scale_range
-    check_number("scale_range[0]", low, minimum=0.0, strict_min=True)
-    check_number("scale_range[1]", high, minimum=low)
-    if label_scale is None:
-        centre = (low + high) / 2
-    else:
-        centre = check_number("label_scale", label_scale, minimum=0.0, strict_min=True)
-    out = params.clone()
-    w0 = params[:, 0, 0]
-    others = params[:, 1:, 0].sum(1)
-    finite = torch.isfinite(disp)
-    out[:, 0, 0] = torch.where(finite, torch.maximum(w0, others), torch.zeros_like(w0))
-    out[:, 0, 1] = torch.where(finite, disp.to(params.dtype), torch.zeros_like(w0))
-    b0 = params[:, 0, 2]
-    acc = torch.promote_types(b0.dtype, torch.float32)
-    b0_mean = b0.to(acc).mean() if b0.numel() else b0.new_zeros((), dtype=acc)
-    out[:, 0, 2] = (b0.to(acc) - b0_mean + centre).clamp(low, high).to(params.dtype)
-    return out

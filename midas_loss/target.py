@@ -8,10 +8,22 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from .core.checks import check_choice, check_disparity, check_members, check_number, check_optional_int
-from .kernels.runtime import BACKENDS, Backend
 from .clustering import cluster_modes
+from .core.checks import (
+    check_choice,
+    check_disparity,
+    check_members,
+    check_number,
+    check_optional_int,
+)
+from .kernels.runtime import BACKENDS, Backend
 from .modes import find_modes
+from .official import (
+    RELEASE_LABEL_REPEATS,
+    RELEASE_ROUNDS,
+    official_cluster_modes,
+    official_find_modes,
+)
 from .presets import PRESETS, Preset
 
 __all__ = ["DEFAULT_MAX_MODES", "MidasTarget", "midas_target"]
@@ -24,6 +36,38 @@ __all__ = ["DEFAULT_MAX_MODES", "MidasTarget", "midas_target"]
 #: extra one-bin tail mode that joins a cluster changes the cluster's mean w and b. A cap is
 #: therefore a change of method, not an approximation; pass ``max_modes=K`` deliberately.
 DEFAULT_MAX_MODES: int | None = None
+
+#: The arguments of each preset that shape the target (and so go into :attr:`MidasTarget.hparams`),
+#: besides ``preset``; every other argument must keep its default.
+_COMMON = ("eps", "radius", "min_pts", "label_weight", "label_scale")
+_PRESET_ARGS: dict[str, tuple[str, ...]] = {
+    "paper": (*_COMMON, "sigma", "max_modes", "max_clusters", "drop_noise"),
+    "official": (*_COMMON, "split_rounds", "cluster_rounds", "label_repeats"),
+}
+#: Defaults of the arguments that only one preset uses (``backend``: the paper preset's only).
+_ONLY_DEFAULTS: dict[str, Any] = {
+    "sigma": 1e-3,
+    "max_modes": DEFAULT_MAX_MODES,
+    "max_clusters": None,
+    "drop_noise": True,
+    "split_rounds": RELEASE_ROUNDS,
+    "cluster_rounds": RELEASE_ROUNDS,
+    "label_repeats": RELEASE_LABEL_REPEATS,
+}
+
+
+def _check_preset_args(preset: str, backend: str, args: dict[str, Any]) -> None:
+    """Raise if an argument that ``preset`` does not use differs from its default."""
+    used = _PRESET_ARGS[preset]
+    bad = [f"{k}={v!r}" for k, v in args.items() if k not in used and v != _ONLY_DEFAULTS[k]]
+    if preset == "official" and backend != "auto":
+        bad.append(f"backend={backend!r}")
+    if bad:
+        other = "official" if preset == "paper" else "paper"
+        raise ValueError(
+            f"preset={preset!r}: expected the defaults of the arguments only preset={other!r} "
+            f"uses, got {', '.join(bad)}"
+        )
 
 
 def midas_target(
@@ -42,6 +86,9 @@ def midas_target(
     preset: Preset = "paper",
     check_values: bool = True,
     backend: Backend = "auto",
+    split_rounds: int = RELEASE_ROUNDS,
+    cluster_rounds: int = RELEASE_ROUNDS,
+    label_repeats: int = RELEASE_LABEL_REPEATS,
 ) -> Tensor:
     """Build MIDAS target parameters from an ensemble's probability volumes and the label.
 
@@ -51,9 +98,11 @@ def midas_target(
 
     ``preset="official"``: the rules of the authors' release (five extraction rounds per member
     on a precomputed edge map, greedy chain clustering with the label point counted three
-    times, five output slots, label cluster mu not reset). ``max_modes``, ``max_clusters``,
-    ``sigma`` and ``drop_noise`` do not apply to it; the release's training-time correction of
-    slot 0 is :func:`~midas_loss.official_label_correction`, applied by the loss.
+    times, five output slots, label cluster mu not reset). ``sigma``, ``max_modes``,
+    ``max_clusters``, ``drop_noise`` and ``backend`` do not apply to it (a non-default value
+    raises), nor do ``split_rounds``, ``cluster_rounds`` and ``label_repeats`` to the paper
+    preset. The release's training-time correction of slot 0 is
+    :func:`~midas_loss.official_label_correction`, applied by the loss.
 
     Args:
         member_probs: M probability volumes of one shape, or one stacked tensor.
@@ -74,6 +123,12 @@ def midas_target(
             installed, else the vectorized torch code), ``"torch"`` or ``"numba"``, for
             :func:`~midas_loss.find_modes` and :func:`~midas_loss.cluster_modes`. The paper
             preset only; results do not depend on it beyond float64 rounding.
+        split_rounds: Official preset: extraction rounds (slots) per member (5, the release's).
+        cluster_rounds: Official preset: clustering rounds, the output slots (5).
+        label_repeats: Official preset: how many times the label point counts (3).
+
+    Raises:
+        ValueError: An argument the chosen preset does not use is not at its default.
 
     Returns:
         Mode parameters (w, mu, b), label cluster in slot 0.
@@ -85,15 +140,17 @@ def midas_target(
     """
     check_choice("preset", preset, PRESETS)
     check_choice("backend", backend, BACKENDS)
+    only = {k: v for k, v in locals().items() if k in _ONLY_DEFAULTS}
+    _check_preset_args(preset, backend, only)
     members = check_members("member_probs", member_probs, check_values=check_values)
     b, d, h, w = members[0].shape
     disp = check_disparity("disp", disp, b, h, w)
     if disp.device != members[0].device:
         raise ValueError(f"disp: expected device {members[0].device} (that of the volumes), got {disp.device}")
     if preset == "official":
-        from .official.split_cluster import official_cluster_modes, official_find_modes
-
-        modes = [official_find_modes(m, eps=eps, check_values=False) for m in members]
+        modes = [
+            official_find_modes(m, eps=eps, rounds=split_rounds, check_values=False) for m in members
+        ]
         return official_cluster_modes(
             torch.cat(modes, 1),
             disp,
@@ -101,6 +158,8 @@ def midas_target(
             min_pts=min_pts,
             label_weight=label_weight,
             label_scale=label_scale,
+            label_repeats=label_repeats,
+            rounds=cluster_rounds,
             check_values=False,
         )
     modes = [
@@ -137,6 +196,12 @@ class MidasTarget(nn.Module):
         preset: ``"paper"`` or ``"official"``.
         backend: ``"auto"``, ``"torch"`` or ``"numba"`` (see :func:`midas_target`); not part
             of :attr:`hparams`, since it does not change the target.
+        split_rounds: Official preset: extraction rounds per member (5).
+        cluster_rounds: Official preset: clustering rounds, the output slots (5).
+        label_repeats: Official preset: how many times the label point counts (3).
+
+    Raises:
+        ValueError: An argument the chosen preset does not use is not at its default.
 
     Shape:
         - member_probs: M x (B, D, H, W) or (M, B, D, H, W)
@@ -165,6 +230,9 @@ class MidasTarget(nn.Module):
         drop_noise: bool = True,
         preset: Preset = "paper",
         backend: Backend = "auto",
+        split_rounds: int = RELEASE_ROUNDS,
+        cluster_rounds: int = RELEASE_ROUNDS,
+        label_repeats: int = RELEASE_LABEL_REPEATS,
     ) -> None:
         super().__init__()
         check_choice("preset", preset, PRESETS)
@@ -177,6 +245,14 @@ class MidasTarget(nn.Module):
         check_number("label_scale", label_scale, minimum=0.0, strict_min=True)
         check_optional_int("max_modes", max_modes)
         check_optional_int("max_clusters", max_clusters)
+        for name, value in (
+            ("split_rounds", split_rounds),
+            ("cluster_rounds", cluster_rounds),
+            ("label_repeats", label_repeats),
+        ):
+            check_number(name, value, minimum=1, integer=True)
+        only = {k: v for k, v in locals().items() if k in _ONLY_DEFAULTS}
+        _check_preset_args(preset, backend, only)
         self.eps = eps
         self.sigma = sigma
         self.radius = radius
@@ -186,24 +262,17 @@ class MidasTarget(nn.Module):
         self.max_modes = max_modes
         self.max_clusters = max_clusters
         self.drop_noise = bool(drop_noise)
+        self.split_rounds = split_rounds
+        self.cluster_rounds = cluster_rounds
+        self.label_repeats = label_repeats
         self.preset: Preset = preset
         self.backend: Backend = backend
 
     @property
     def hparams(self) -> dict[str, Any]:
-        """All hyper-parameters as a JSON-serialisable dict (for cache metadata)."""
-        return {
-            "preset": self.preset,
-            "eps": self.eps,
-            "sigma": self.sigma,
-            "radius": self.radius,
-            "min_pts": self.min_pts,
-            "label_weight": self.label_weight,
-            "label_scale": self.label_scale,
-            "max_modes": self.max_modes,
-            "max_clusters": self.max_clusters,
-            "drop_noise": self.drop_noise,
-        }
+        """The hyper-parameters that shape the target, as a JSON-serialisable dict (for cache
+        metadata): ``preset`` and the arguments that preset uses."""
+        return {"preset": self.preset, **{k: getattr(self, k) for k in _PRESET_ARGS[self.preset]}}
 
     def extra_repr(self) -> str:
         return ", ".join(f"{k}={v!r}" for k, v in self.hparams.items())

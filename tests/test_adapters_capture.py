@@ -22,7 +22,8 @@ from torch import nn
 
 from midas_loss.adapters import capture as capture_mod
 from midas_loss.adapters import capture_volumes, pcwnet
-from midas_loss.adapters._common import import_upstream, no_cuda
+from midas_loss.adapters.compat import no_cuda
+from midas_loss.adapters.upstream import import_upstream
 
 D = 8
 

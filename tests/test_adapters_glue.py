@@ -12,7 +12,8 @@ from PIL import Image
 from test_adapters_capture import D, load, make_repo, pair
 
 from midas_loss.adapters import collate, gwcnet, load_crop, pcwnet, psmnet, target_file
-from midas_loss.adapters._common import load_state_dict, no_cuda
+from midas_loss.adapters.compat import no_cuda
+from midas_loss.adapters.upstream import load_state_dict
 from midas_loss.io import save_target
 
 
@@ -116,7 +117,7 @@ def test_member_gives_the_final_volume(name: str, tmp_path: Path) -> None:
     rp = torch.nn.functional.pad(right, (0, rgt, top, 0))
     with no_cuda(), torch.no_grad():
         if name == "pcwnet":
-            with pcwnet.cpu_compat(module=m._module, align_corners=True):
+            with pcwnet.cpu_compat(module=m.module, align_corners=True):
                 out = m.net(lp, rp)[1][0]
         else:
             out = m.net(lp, rp)

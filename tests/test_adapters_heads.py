@@ -12,6 +12,7 @@ from test_adapters_capture import load, pair
 
 from midas_loss.adapters import (
     GWCNET_LAYOUT,
+    LAYOUTS,
     PCWNET_LAYOUT,
     PSMNET_LAYOUT,
     AdapterLoss,
@@ -19,21 +20,54 @@ from midas_loss.adapters import (
     adapter_loss,
     capture_volumes,
     check_pairing,
+    gwcnet,
     pair_volumes,
+    pcwnet,
+    psmnet,
 )
-from midas_loss.losses import GWCNET_WEIGHTS, PCWNET_WEIGHTS, PSMNET_WEIGHTS
 
 D = 8
 
 
-def test_layout_weights_match_the_loss_constants() -> None:
-    assert PSMNET_LAYOUT.volume_weights == PSMNET_WEIGHTS
-    assert GWCNET_LAYOUT.volume_weights == GWCNET_WEIGHTS
-    assert PCWNET_LAYOUT.volume_weights == PCWNET_WEIGHTS
-    assert PCWNET_LAYOUT.volume_outputs == ("pred0", "combine", "pred1", "pred2", "pred3")
-    assert PCWNET_LAYOUT.order == (0, 4, 1, 2, 3)
-    assert PCWNET_LAYOUT.residual == ("disp_finetune",) and PCWNET_LAYOUT.residual_weights == (1.3,)
-    assert PSMNET_LAYOUT.order == (0, 1, 2) and GWCNET_LAYOUT.order == (0, 1, 2, 3)
+@pytest.mark.parametrize("name", ["psmnet", "gwcnet", "pcwnet"])
+def test_layout_pairs_the_volumes_of_a_network_shaped_like_upstream(name: str, tmp_path: Path) -> None:
+    """On a fake network with the upstream's call and return order, the layout's order gives
+    each returned output the volume that regresses to it, its ``returned`` matches the number of
+    outputs, and the residual outputs are exactly those with no volume."""
+    layout = LAYOUTS[name]
+    glue = {"psmnet": psmnet, "gwcnet": gwcnet, "pcwnet": pcwnet}[name]
+    net, module = load(tmp_path, name)
+    net.train()
+    with glue.cpu_compat(module=module), glue.capture(net, module=module) as cap:
+        outs = list(net(*pair()))
+        recorded = cap.volumes()
+    assert len(outs) == len(layout.returned) and len(recorded) == len(layout.regressed)
+    paired = pair_volumes(layout, recorded)
+    check_pairing(layout, paired, outs)
+    ramp = torch.arange(D, dtype=torch.float32).view(1, D, 1, 1)
+    estimates = [(v * ramp).sum(1) for v in recorded]
+    for i, out in enumerate(outs):  # an output without a volume matches none of them
+        hits = [e for e in estimates if torch.allclose(e, out.reshape(e.shape), atol=1e-4)]
+        assert bool(hits) == (layout.returned[i] not in layout.residual)
+
+
+def test_midas_weights_are_applied_per_paired_head() -> None:
+    """The total is the weighted sum of the one-head losses of the paired volumes, so a wrong
+    weight or order in a layout changes it."""
+    from midas_loss.losses import mixture_laplacian_ce
+
+    for layout in (PSMNET_LAYOUT, GWCNET_LAYOUT, PCWNET_LAYOUT):
+        _, vols, outs, disp, mask, params = _case(layout)
+        got = adapter_loss(layout, vols, outs, disp, mask, params, residual=False)
+        paired = pair_volumes(layout, vols)
+        ref = sum(
+            w * mixture_laplacian_ce([v], params, disp, mask, weights=(1.0,))
+            for w, v in zip(layout.volume_weights, paired, strict=True)
+        )
+        torch.testing.assert_close(got, ref)
+        swapped = [*reversed(vols)]
+        if len(set(layout.volume_weights)) > 1:
+            assert not torch.allclose(adapter_loss(layout, swapped, outs, disp, mask, params, residual=False), got)
 
 
 def test_layout_validation() -> None:
@@ -231,7 +265,7 @@ def test_function_and_module_agree_and_errors(tmp_path: Path) -> None:
 
 
 def test_a_training_step_on_the_fake_network_lowers_the_loss(tmp_path: Path) -> None:
-    from midas_loss.adapters._common import TrainingAdapter
+    from midas_loss.adapters.training import TrainingAdapter
 
     net, module = load(tmp_path, "gwcnet")
     net.train()

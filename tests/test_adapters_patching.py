@@ -2,15 +2,15 @@
 
 from __future__ import annotations
 
+import dataclasses
 import subprocess
 from pathlib import Path
 
 import pytest
 
-from midas_loss.adapters import _patching
-from midas_loss.adapters._patching import (
-    REPOS,
-    UpstreamRepo,
+from midas_loss.adapters import patching
+from midas_loss.adapters.patching import (
+    REPOSITORIES,
     apply_patches,
     main,
     patch_files,
@@ -48,19 +48,22 @@ def fake(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> tuple[Path, str]:
     patches.mkdir(parents=True)
     (patches / "0001.patch").write_bytes(diff)
     monkeypatch.setenv("MIDAS_ADAPTERS_DIR", str(tmp_path / "patches"))
-    monkeypatch.setitem(REPOS, "pcwnet", UpstreamRepo("pcwnet", "fake/PCWNet", head, ("--loss X",)))
+    fake_entry = dataclasses.replace(
+        REPOSITORIES["pcwnet"], github="fake/PCWNet", commit=head, flags=("--loss X",)
+    )
+    monkeypatch.setitem(REPOSITORIES, "pcwnet", fake_entry)
     return repo, head
 
 
 def test_apply_status_revert_roundtrip(fake: tuple[Path, str], capsys: pytest.CaptureFixture[str]) -> None:
     repo, head = fake
-    assert _patching.status("pcwnet", str(repo)) == "not applied"
+    assert patching.status("pcwnet", str(repo)) == "not applied"
     assert main(["apply", "pcwnet", str(repo)]) == 0
     out = capsys.readouterr().out
     assert "applied 1 patch file(s)" in out and head[:12] in out and "--loss X" in out
     assert (repo / "main.py").read_bytes() == PATCHED  # CRLF kept
     assert (repo / "lf.py").read_bytes() == b"a = 2\n"
-    assert _patching.status("pcwnet", str(repo)) == "applied"
+    assert patching.status("pcwnet", str(repo)) == "applied"
     assert main(["status", "pcwnet", str(repo)]) == 0
     assert main(["apply", "pcwnet", str(repo)]) == 2
     assert "already applied" in capsys.readouterr().err
@@ -87,7 +90,7 @@ def test_conflict_is_reported_by_git_apply_check(fake: tuple[Path, str]) -> None
     (repo / "main.py").write_bytes(b"something else\r\n")
     with pytest.raises(ValueError, match="git apply --check failed"):
         apply_patches("pcwnet", str(repo), echo=lambda s: None)
-    assert _patching.status("pcwnet", str(repo)) == "conflicts"
+    assert patching.status("pcwnet", str(repo)) == "conflicts"
     assert (repo / "main.py").read_bytes() == b"something else\r\n"  # untouched
 
 
@@ -108,7 +111,7 @@ def test_not_a_checkout(tmp_path: Path, fake: tuple[Path, str]) -> None:
 
 def test_shipped_patches_are_well_formed() -> None:
     """The real patch files parse, touch the expected files, and PCWNet's keep its CRLF."""
-    root = Path(_patching.__file__).resolve().parents[2] / "adapters"
+    root = Path(patching.__file__).resolve().parents[2] / "adapters"
     expected = {
         "psmnet": {"main.py", "dataloader/SecenFlowLoader.py"},
         "gwcnet": {"main.py", "datasets/sceneflow_dataset.py"},

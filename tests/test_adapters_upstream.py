@@ -266,7 +266,7 @@ _DRIVER = textwrap.dedent(
     os.chdir(repo)
     sys.path.insert(0, repo)
     if pristine:  # the unpatched code on the CPU, helped from outside
-        from midas_loss.adapters._common import no_cuda
+        from midas_loss.adapters.compat import no_cuda
         no_cuda()
         if os.path.exists(os.path.join(repo, "models", "pwcnet.py")):
             import models.pwcnet
@@ -536,13 +536,13 @@ def test_member_matches_upstream_eval(name: str, env: str, tmp_path: Path) -> No
     assert vol.shape == (1, MAXDISP, h - 5, w - 7)
     torch.testing.assert_close(vol.sum(1), torch.ones(1, h - 5, w - 7))
     # the upstream eval output on the padded input, cropped like the member crops
-    from midas_loss.adapters._common import no_cuda
+    from midas_loss.adapters.compat import no_cuda
 
     lp = torch.nn.functional.pad(left, (0, 7, 5, 0))
     rp = torch.nn.functional.pad(right, (0, 7, 5, 0))
     with no_cuda(), torch.no_grad():
         if name == "pcwnet":
-            with pcwnet.cpu_compat(module=m._module):
+            with pcwnet.cpu_compat(module=m.module):
                 out = m.net(lp, rp)[1][0]
         else:
             out = m.net(lp, rp)

@@ -7,10 +7,11 @@ from pathlib import Path
 import pytest
 
 from midas_loss import cli
+from midas_loss.cli.generate import target_kwargs
 from midas_loss._version import __version__
 
 pytest.importorskip("PIL")
-from test_generate import make_dataset, run_cli, write_ensemble
+from test_generate import generate_args, make_dataset, run_cli, write_ensemble
 
 
 def test_parser_maps_options_to_target_kwargs() -> None:
@@ -37,7 +38,7 @@ def test_parser_maps_options_to_target_kwargs() -> None:
             "0.7",
         ]
     )
-    assert cli._target_kwargs(args) == {
+    assert target_kwargs(args) == {
         "preset": "official",
         "radius": 2.5,
         "min_pts": 3,
@@ -54,7 +55,7 @@ def test_parser_maps_options_to_target_kwargs() -> None:
     bare = cli.build_parser().parse_args(
         ["generate", "--list", "l", "--out", "o", "--ensemble", "e.py:f"]
     )
-    assert cli._target_kwargs(bare) == {}  # MidasTarget's own defaults
+    assert target_kwargs(bare) == {}  # MidasTarget's own defaults
 
 
 def test_parser_rejects_bad_values(capsys: pytest.CaptureFixture[str]) -> None:
@@ -77,18 +78,7 @@ def test_parser_rejects_bad_values(capsys: pytest.CaptureFixture[str]) -> None:
 def test_errors_exit_2_with_message(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     lst = make_dataset(tmp_path, n=1)
     rc = cli.main(
-        [
-            "generate",
-            "--list",
-            str(lst),
-            "--root",
-            str(tmp_path),
-            "--out",
-            str(tmp_path / "o"),
-            "--ensemble",
-            "no_such_module_xyz:fn",
-            "--no-progress",
-        ]
+        generate_args(lst, tmp_path, tmp_path / "o", "no_such_module_xyz:fn", "--no-progress")
     )
     assert rc == 2 and "cannot import module 'no_such_module_xyz'" in capsys.readouterr().err
     rc = cli.main(
@@ -103,18 +93,7 @@ def test_dry_run_with_progress_in_process(
     lst = make_dataset(tmp_path, n=2)
     spec = write_ensemble(tmp_path)
     rc = cli.main(
-        [
-            "generate",
-            "--list",
-            str(lst),
-            "--root",
-            str(tmp_path),
-            "--out",
-            str(tmp_path / "o"),
-            "--ensemble",
-            spec,
-            "--dry-run",
-        ]
+        generate_args(lst, tmp_path, tmp_path / "o", spec, "--dry-run")
     )
     err = capsys.readouterr().err
     assert (
@@ -126,23 +105,9 @@ def test_python_dash_m_entry_point(tmp_path: Path) -> None:
     lst = make_dataset(tmp_path, n=2)
     spec = write_ensemble(tmp_path)
     r = run_cli(
-        [
-            "generate",
-            "--list",
-            str(lst),
-            "--root",
-            str(tmp_path),
-            "--out",
-            str(tmp_path / "o"),
-            "--ensemble",
-            spec,
-            "--limit",
-            "1",
-            "--workers",
-            "1",
-            "--max-clusters",
-            "4",
-        ]
+        generate_args(
+            lst, tmp_path, tmp_path / "o", spec, "--limit", "1", "--workers", "1", "--max-clusters", "4"
+        )
     )
     assert r.returncode == 0, r.stderr
     assert "1 done" in r.stderr
@@ -154,9 +119,9 @@ def test_python_dash_m_entry_point(tmp_path: Path) -> None:
 
 
 def test_keep_noise_flag_maps_to_drop_noise_false() -> None:
-    from midas_loss.cli import _target_kwargs, build_parser
+    from midas_loss.cli import build_parser
 
     base = ["generate", "--list", "l.txt", "--out", "o", "--ensemble", "e.py:f"]
-    assert "drop_noise" not in _target_kwargs(build_parser().parse_args(base))
-    kw = _target_kwargs(build_parser().parse_args([*base, "--keep-noise", "--max-modes", "none"]))
+    assert "drop_noise" not in target_kwargs(build_parser().parse_args(base))
+    kw = target_kwargs(build_parser().parse_args([*base, "--keep-noise", "--max-modes", "none"]))
     assert kw["drop_noise"] is False and kw["max_modes"] is None

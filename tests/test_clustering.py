@@ -185,12 +185,12 @@ class TestErrors:
 
 
 def test_row_chunking_does_not_change_results(monkeypatch: pytest.MonkeyPatch) -> None:
-    import midas_loss.clustering as clustering_mod
+    from midas_loss.kernels import chunks
 
     m = torch.from_numpy(random_modes(2, 10, 7, 5, 48))
     disp = torch.from_numpy(RNG.uniform(0, 48, (2, 7, 5)))
     whole = cluster_modes(m, disp, 48, backend="torch")
-    monkeypatch.setattr(clustering_mod, "CHUNK_POINTS", 1)  # one row per chunk
+    monkeypatch.setattr(chunks, "CLUSTER_POINTS", 1)  # one row per chunk
     torch.testing.assert_close(cluster_modes(m, disp, 48, backend="torch"), whole)
 
 

@@ -6,6 +6,7 @@ import os
 
 import numpy as np
 import pytest
+import torch
 from PIL import Image
 
 from midas_loss.datasets import (
@@ -18,6 +19,7 @@ from midas_loss.datasets import (
     dataset_names,
     get_dataset,
     halve_block_mean,
+    halve_disparity,
 )
 from midas_loss.io.images import write_kitti_disparity
 from midas_loss.io.pfm import write_pfm
@@ -271,6 +273,33 @@ def test_halve_block_mean_rounding_and_odd_sizes():
     np.testing.assert_array_equal(halve_block_mean(b), [[1]])  # 2/4 = 0.5 rounds up
     c = np.array([[0, 0], [0, 1]], dtype=np.uint8)
     np.testing.assert_array_equal(halve_block_mean(c), [[0]])  # 1/4 rounds down
+
+
+@pytest.mark.parametrize("max_spread", [None, 1.0])
+def test_halve_disparity_rule_and_marker(max_spread):
+    rng = np.random.default_rng(3)
+    d = rng.uniform(3, 9, size=(7, 9))
+    d[0, 0], d[2, 5], d[4, 0], d[6, 6] = np.inf, np.nan, 0.0, -2.0  # all invalid labels
+    d[5, 3] += 5  # a depth edge
+    out = halve_disparity(torch.from_numpy(d), max_spread=max_spread)
+    assert out.shape == (3, 4) and out.dtype == torch.float64
+    ref = np.full((3, 4), np.inf)
+    for i in range(3):
+        for j in range(4):
+            blk = d[2 * i : 2 * i + 2, 2 * j : 2 * j + 2]
+            if not (np.isfinite(blk) & (blk > 0)).all():
+                continue
+            if max_spread is not None and blk.max() - blk.min() > max_spread:
+                continue
+            ref[i, j] = blk.mean() / 2
+    np.testing.assert_allclose(out.numpy(), ref, rtol=1e-12)
+    assert torch.isposinf(out[~torch.isfinite(out)]).all()  # the invalid marker is +inf
+    f32 = halve_disparity(torch.from_numpy(d.astype(np.float32)), accumulate=torch.float64)
+    assert f32.dtype == torch.float32
+    with pytest.raises(ValueError, match="disparity: expected at least 2x2 pixels"):
+        halve_disparity(torch.ones(1, 4))
+    with pytest.raises(ValueError, match="max_spread"):
+        halve_disparity(torch.ones(2, 2), max_spread=-1.0)
 
 
 # --------------------------------------------------------------------------- roots and errors

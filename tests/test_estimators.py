@@ -217,13 +217,13 @@ def test_dme_property_matches_reference(d: int, seed: int, sparse: bool) -> None
 
 @pytest.mark.parametrize("budget", [1, 50, 200, 700])
 def test_dme_chunking_does_not_change_results(monkeypatch, budget: int) -> None:
-    from midas_loss.kernels import dme as _dme
+    from midas_loss.kernels import chunks
 
     prob = multimodal(3, 10, 5, 7, seed=9).requires_grad_(True)
     whole = dme(prob)
     (grad_whole,) = torch.autograd.grad(whole.square().sum(), prob)
-    monkeypatch.setattr(_dme, "CPU_CHUNK", budget)
-    assert len(list(_dme.chunks(3, 5, 10 * 7, budget))) > 1
+    monkeypatch.setattr(chunks, "DME_CPU_ELEMENTS", budget)
+    assert len(list(chunks.chunk_slices(3, 5, 10 * 7, budget))) > 1
     chunked = dme(prob)
     (grad_chunked,) = torch.autograd.grad(chunked.square().sum(), prob)
     # The windows are per pixel; only the rounding of the final sums (BLAS blocking) may move.
@@ -236,10 +236,10 @@ def test_dme_chunking_does_not_change_results(monkeypatch, budget: int) -> None:
     [(3, 5, 7, 1), (3, 5, 7, 30), (3, 5, 7, 40), (2, 9, 4, 1000), (1, 4, 10, 25)],
 )
 def test_chunks_cover_every_pixel_once(batch: int, height: int, per_row: int, budget: int) -> None:
-    from midas_loss.kernels import dme as _dme
+    from midas_loss.kernels.chunks import chunk_slices
 
     hits = torch.zeros(batch, height, dtype=torch.int64)
-    for bs, hs in _dme.chunks(batch, height, per_row, budget):
+    for bs, hs in chunk_slices(batch, height, per_row, budget):
         hits[bs, hs] += 1
     assert bool((hits == 1).all())
 

@@ -18,18 +18,11 @@ from test_datasets import PAIRS, H, W, expected, fake_left, make_all, make_kitti
 
 from midas_loss.datasets import DATASETS, KITTI2015, get_dataset
 from midas_loss.estimators import argmax_disparity, dme, soft_argmin
-from midas_loss.offline.evaluate import (
-    PROTOCOL,
-    EvaluationReport,
-    add_evaluate_parser,
-    evaluate,
-    format_table,
-    load_models,
-    mean_rank,
-    predict_disparity,
-    rank_with_ties,
-    run_evaluate,
-)
+from midas_loss.cli.evaluate import add_evaluate_parser, run_evaluate
+from midas_loss.offline.ensemble import load_models
+from midas_loss.offline.evaluate import PROTOCOL, evaluate
+from midas_loss.offline.inference import predict_disparity
+from midas_loss.offline.report import EvaluationReport, format_table, mean_rank, rank_with_ties
 
 # --------------------------------------------------------------------------- tiny models
 
@@ -514,45 +507,28 @@ def test_cli_errors(roots, tmp_path, capsys, monkeypatch):
     assert run_evaluate(args) == 2
     err = capsys.readouterr().err
     assert "midas-loss evaluate: error: eth3d: no root folder" in err and "MIDAS_ETH3D" in err
-    args = _parser().parse_args(
-        [
-            "evaluate",
-            "--model",
-            f"{spec}:one",
-            "--model",
-            f"{spec}:one",
-            "--dataset",
-            "eth3d",
-            "--eth3d-root",
-            roots["eth3d"],
-            "--no-progress",
-        ]
-    )
+    args = _parser().parse_args(_eth3d_argv(roots, f"{spec}:one", f"{spec}:one"))
     assert run_evaluate(args) == 2
     assert "given twice; use NAME=SPEC" in capsys.readouterr().err
 
 
-def test_cli_main_if_registered(roots, tmp_path, capsys):
+def _eth3d_argv(roots, *models: str) -> list[str]:
+    """``midas-loss evaluate`` arguments: ``models`` on the ETH3D fixture, no progress bar."""
+    argv = ["evaluate"]
+    for m in models:
+        argv += ["--model", m]
+    return [*argv, "--dataset", "eth3d", "--eth3d-root", roots["eth3d"], "--no-progress"]
+
+
+def test_cli_main_registers_evaluate(roots, tmp_path, capsys):
     from midas_loss import cli
 
     parser = cli.build_parser()
     sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
-    if "evaluate" not in sub.choices:
-        pytest.skip("midas_loss.cli does not register 'evaluate' yet")
+    assert "evaluate" in sub.choices, "midas_loss.cli does not register 'evaluate'"
     spec = tmp_path / "models.py"
     spec.write_text(SPEC)
-    rc = cli.main(
-        [
-            "evaluate",
-            "--model",
-            f"{spec}:one",
-            "--dataset",
-            "eth3d",
-            "--eth3d-root",
-            roots["eth3d"],
-            "--no-progress",
-        ]
-    )
+    rc = cli.main(_eth3d_argv(roots, f"{spec}:one"))
     assert rc == 0 and "ETH3D >1px" in capsys.readouterr().out
 
 

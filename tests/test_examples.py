@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
-import dataclasses
 import argparse
+import dataclasses
 import itertools
 import json
 import math
 import os
+import re
+import runpy
 import subprocess
 import sys
 from pathlib import Path
@@ -16,9 +18,13 @@ import numpy as np
 import pytest
 import torch
 
-from midas_loss import midas_target
+from midas_loss import MidasTarget, midas_target
 from midas_loss.cli import demo as demo_cli
-from midas_loss.toy import pipeline as P
+from midas_loss.core.progress import Progress
+from midas_loss.toy import config as C
+from midas_loss.toy import report as Rep
+from midas_loss.toy import runner as R
+from midas_loss.toy import training as T
 
 REPO = Path(__file__).resolve().parents[1]
 EXAMPLES = REPO / "examples"
@@ -39,11 +45,22 @@ def test_quickstart_runs(tmp_path: Path) -> None:
     out = run_example(
         [str(EXAMPLES / "quickstart.py"), "--size", "8", "12", "--steps", "3"], tmp_path
     )
-    assert "cluster 0 (label)" in out
-    assert "MixtureLaplacianCE" in out
-    line = next(s for s in out.splitlines() if s.startswith("DME at pixel"))
-    label = float(line.split("label ")[1].rstrip(")"))
-    assert math.isfinite(label) and 10 <= label <= 35  # the synthetic labels' range
+    label = float(re.search(r"^label disparity at pixel \(4, 6\): ([\d.]+)$", out, re.M)[1])
+    # the fused target's label cluster sits on the label
+    mu0 = float(re.search(r"cluster 0 \(label\): w=[\d.]+ mu=([\d.]+)", out)[1])
+    assert abs(mu0 - label) < 0.5
+    # the stand-in student's loss falls, and its DME estimate recovers the label
+    losses = [float(v) for v in re.findall(r"MixtureLaplacianCE = ([\d.]+)", out)]
+    assert len(losses) == 2 and losses[1] < 0.9 * losses[0]
+    est, label2 = (
+        float(v)
+        for v in re.search(r"DME at pixel \(4, 6\): ([\d.]+) \(label ([\d.]+)\)", out).groups()
+    )
+    assert label2 == label and abs(est - label) < 0.5
+    err_dme, err_soft = (
+        float(v) for v in re.search(r"DME ([\d.]+) px, soft-argmin ([\d.]+) px", out).groups()
+    )
+    assert err_dme < 0.5 and err_dme < 0.25 * err_soft
 
 
 def test_plot_target_runs(tmp_path: Path) -> None:
@@ -97,7 +114,7 @@ def test_mini_pipeline_smoke(tmp_path: Path) -> None:
     )
     assert "estimated time" in out
     r = json.loads((out_dir / "results.json").read_text())
-    assert [s["method"] for s in r["students"]] == list(P.METHODS)
+    assert [s["method"] for s in r["students"]] == list(C.METHODS)
     assert [m["name"] for m in r["members"]] == ["gwc-s0", "concat-s0"]
     assert set(r["seconds"]) >= {"data", "ensemble", "targets", "students", "total"}
     rows = [*r["members"], *r["students"], *({"scores": v} for v in r["constants"].values())]
@@ -109,35 +126,127 @@ def test_mini_pipeline_smoke(tmp_path: Path) -> None:
             assert 0 <= s["bad_3"] <= s["bad_2"] <= s["bad_1"] <= 100
     # the training set and both target caches exist, one file per pair, with the settings used
     lines = (out_dir / "data" / "train.txt").read_text().splitlines()
-    assert len(lines) == P.PRESETS["smoke"].train_pairs
+    assert len(lines) == C.PRESETS["smoke"].train_pairs
     from midas_loss.io import read_metadata
 
     for cache, min_pts in (("cache_midas", 2), ("cache_no_filter", 1)):
         files = sorted((out_dir / cache).rglob("*.npz"))
         assert len(files) == len(lines)
         meta = read_metadata(files[0])
-        assert meta is not None and meta["num_bins"] == P.PRESETS["smoke"].num_bins
+        assert meta is not None and meta["num_bins"] == C.PRESETS["smoke"].num_bins
         assert json.dumps(min_pts) in json.dumps(meta["settings"])
     table = (out_dir / "table.md").read_text()
-    for label in [*P.METHODS.values(), "constant (train median)", "member gwc-s0"]:
+    for label in [*C.METHODS.values(), "constant (train median)", "member gwc-s0"]:
         assert label in table
     if r["figures"]:
         assert all(Path(f).is_file() for f in r["figures"])
     assert sorted(p.name for p in (out_dir / "checkpoints").glob("*.pt")) == sorted(
         [f"member_{n}.pt" for n in ("gwc-s0", "concat-s0")]
-        + [f"student_{m}-s0.pt" for m in P.METHODS]
+        + [f"student_{m}-s0.pt" for m in C.METHODS]
     )
+    _check_cached_targets(out_dir)
+    _check_student_beats_constant(out_dir, r["num_slots"]["midas"])
+
+
+def _pairs(out_dir: Path) -> list[tuple[torch.Tensor, torch.Tensor, torch.Tensor, str]]:
+    from midas_loss.io import image_to_tensor, read_disparity, read_filelist, read_image
+
+    data = out_dir / "data"
+    return [
+        (
+            image_to_tensor(read_image(s.resolve("left")), "unit")[None],
+            image_to_tensor(read_image(s.resolve("right")), "unit")[None],
+            torch.from_numpy(read_disparity(s.resolve("disparity")))[None],
+            Path(s.disparity).stem,
+        )
+        for s in read_filelist(data / "train.txt", data, require_disparity=True)
+    ]
+
+
+def _check_cached_targets(out_dir: Path) -> None:
+    """Every cached target equals MidasTarget (the run's settings) of the members' volumes."""
+    from midas_loss.core.slots import pad_slots
+    from midas_loss.io import load_target, read_metadata
+
+    checkpoints = runpy.run_path(str(out_dir / "ensemble.py"))["CHECKPOINTS"]
+    assert [Path(c).name for c in checkpoints] == ["member_gwc-s0.pt", "member_concat-s0.pt"]
+    members = T.load_members(checkpoints)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # as the generate subprocess
+    try:
+        with torch.no_grad():
+            pairs = [
+                ([m(left, right) for m in members], disp, stem)
+                for left, right, disp, stem in _pairs(out_dir)
+            ]
+    finally:
+        torch.set_num_threads(threads)
+    for cache, target in (
+        ("cache_midas", MidasTarget()),
+        ("cache_no_filter", MidasTarget(min_pts=1)),
+    ):
+        files = {p.stem: p for p in (out_dir / cache).rglob("*.npz")}
+        assert len(files) == len(pairs)
+        for vols, disp, stem in pairs:
+            meta = read_metadata(files[stem])
+            assert meta is not None
+            assert meta["settings"]["hparams"] == json.loads(
+                json.dumps(dict(target.hparams), sort_keys=True)
+            )
+            stored = load_target(files[stem])
+            fresh = target(vols, disp)[0]
+            assert fresh.shape[0] <= stored.shape[0]
+            fresh = pad_slots(fresh, stored.shape[0]).to(torch.float16).float()
+            torch.testing.assert_close(stored, fresh, rtol=1e-3, atol=1e-3)
+
+
+def _check_student_beats_constant(out_dir: Path, num_slots: int) -> None:
+    """A MIDAS student trained on the run's data and targets fits them better than the best
+    constant (the training median); a broken loss or target does not."""
+    from midas_loss.estimators import soft_argmin
+    from midas_loss.metrics import epe
+
+    data = out_dir / "data"
+    smoke = C.PRESETS["smoke"]
+    job = {
+        "name": "check",
+        "arch": "gwc",
+        "width": smoke.net_width,
+        "num_bins": smoke.num_bins,
+        "method": "midas",
+        "init_seed": 0,
+        "data_seed": 0,
+        "steps": 30,
+        "batch_size": 2,
+        "lr": 2e-2,
+        "root": str(data),
+        "filelist": str(data / "train.txt"),
+        "cache": str(out_dir / "cache_midas"),
+        "num_slots": num_slots,
+        "checkpoint": str(out_dir / "check.pt"),
+    }
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        net = T.train(job)
+        lefts, rights, disp = T.load_images(job["root"], job["filelist"])
+        with torch.no_grad():
+            pred = soft_argmin(net(lefts.float() / 255, rights.float() / 255))
+    finally:
+        torch.set_num_threads(threads)
+    const = torch.full_like(disp, float(disp[torch.isfinite(disp)].median()))
+    d = smoke.num_bins
+    assert float(epe(pred, disp, max_disp=d)) < 0.9 * float(epe(const, disp, max_disp=d))
 
 
 def test_demo_subcommand() -> None:
     from midas_loss.cli import build_parser
 
     sub = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
-    if "demo" not in sub.choices:
-        pytest.skip("midas-loss has no 'demo' subcommand yet (cli.py is the lead's)")
+    assert "demo" in sub.choices
     args = build_parser().parse_args(["demo", "--quick", "--seeds", "3", "--out", "x"])
     cfg = demo_cli.config_from_args(args)
-    assert cfg.seeds == (3,) and cfg.out == "x" and cfg.steps == P.PRESETS["quick"].steps
+    assert cfg.seeds == (3,) and cfg.out == "x" and cfg.steps == C.PRESETS["quick"].steps
 
 
 # ------------------------------------------------------------------------------ pieces
@@ -164,12 +273,12 @@ def test_min_pts_one_is_no_filtering(seed: int) -> None:
 def test_runner_spawns_workers_and_writes_shards(tmp_path: Path) -> None:
     pytest.importorskip("PIL")
     pytest.importorskip("skimage")
-    runner = P._Runner(2, 1)
+    runner = R.Runner(2, 1)
     try:
-        bar = P._Progress(3, "t", "pair", enabled=False)
+        bar = Progress(3, "t", unit="pair", enabled=False)
         cfg = {"height": 16, "width": 24, "disp_range": (1.0, 6.0)}
         res = runner.map(
-            P._write_shard,
+            R.write_shard,
             [(str(tmp_path), [0, 1], cfg, "a.txt"), (str(tmp_path), [2], cfg, "b.txt")],
             bar,
             count=lambda n: n,
@@ -207,7 +316,7 @@ def _fake_results(values: dict[str, list[float]]) -> dict:
 
 
 def test_format_tables_mean_and_half_range() -> None:
-    table = P.format_tables(_fake_results({"midas": [1.0, 2.0, 4.0], "smooth_l1": [3.0]}))
+    table = Rep.format_tables(_fake_results({"midas": [1.0, 2.0, 4.0], "smooth_l1": [3.0]}))
     midas = next(s for s in table.splitlines() if s.startswith("| MIDAS (n=3)"))
     cells = [c.strip() for c in midas.strip("|").split("|")][1:]
     # soft-argmin EPE: mean 7/3, half-range (4 - 1) / 2; >1px = 3x; DME halves
@@ -226,7 +335,7 @@ def test_scores_match_a_numpy_reference() -> None:
     gt[0, :3] = math.inf
     gt[1, 1] = 50.0  # >= D: not evaluated
     pred = gt.nan_to_num(posinf=0.0) + torch.randn(7, 9, generator=g) * 2
-    s = P._scores(pred, gt, 48)
+    s = T.scores(pred, gt, 48)
     p, t = pred.numpy().ravel(), gt.numpy().ravel()
     ok = np.isfinite(t) & (t > 0) & (t < 48)
     err = np.abs(p[ok] - t[ok])
@@ -236,17 +345,17 @@ def test_scores_match_a_numpy_reference() -> None:
 
 
 def test_lr_schedule_warms_up_and_decays() -> None:
-    f = [P._lr_factor(s, 100) for s in range(100)]
+    f = [T.lr_factor(s, 100) for s in range(100)]
     assert f[0] == pytest.approx(0.2) and f[4] == pytest.approx(1.0)
     assert all(a >= b for a, b in itertools.pairwise(f[4:])) and f[-1] >= 0.05
 
 
 def test_schedule_and_estimate() -> None:
-    assert P._schedule([3.0, 2.0, 2.0, 1.0], 2) == 4.0
-    assert P._schedule([5.0], 2) == 5.0
+    assert R.schedule([3.0, 2.0, 2.0, 1.0], 2) == 4.0
+    assert R.schedule([5.0], 2) == 5.0
     calib = {"step_gwc": 0.5, "step_concat": 0.5, "forward_gwc": 0.05, "forward_concat": 0.05}
-    one = P.estimate_seconds(P.PRESETS["default"], calib)
-    more = P.estimate_seconds(dataclasses.replace(P.PRESETS["default"], steps=1000), calib)
+    one = R.estimate_seconds(C.PRESETS["default"], calib)
+    more = R.estimate_seconds(dataclasses.replace(C.PRESETS["default"], steps=1000), calib)
     assert one["total"] == pytest.approx(sum(v for k, v in one.items() if k != "total"))
     assert more["students"] > 1.9 * one["students"] - 60 and more["ensemble"] == one["ensemble"]
 
@@ -265,18 +374,20 @@ def test_schedule_and_estimate() -> None:
 )
 def test_config_validation(kw: dict, match: str) -> None:
     with pytest.raises((TypeError, ValueError), match=match):
-        P.DemoConfig(**kw)
+        C.DemoConfig(**kw)
 
 
 def test_config_from_args() -> None:
     parser = demo_cli.add_arguments(argparse.ArgumentParser())
-    cfg = demo_cli.config_from_args(parser.parse_args(["--smoke", "--methods", "midas", "--no-figures"]))
+    cfg = demo_cli.config_from_args(
+        parser.parse_args(["--smoke", "--methods", "midas", "--no-figures"])
+    )
     assert cfg.methods == ("midas",) and not cfg.figures and cfg.workers == 1
     cfg = demo_cli.config_from_args(parser.parse_args(["--steps", "7", "--seeds", "4", "5"]))
     assert (
         cfg.steps == 7
         and cfg.seeds == (4, 5)
-        and cfg.member_steps == P.PRESETS["default"].member_steps
+        and cfg.member_steps == C.PRESETS["default"].member_steps
     )
     assert cfg.workers <= (os.cpu_count() or 1)
     with pytest.raises(SystemExit):
@@ -284,12 +395,12 @@ def test_config_from_args() -> None:
 
 
 def test_load_members_round_trip(tmp_path: Path) -> None:
-    net = P._net("concat", 8, 24, seed=3).eval()
+    net = T.build_net("concat", 8, 24, seed=3).eval()
     path = tmp_path / "member_x.pt"
     torch.save({"arch": "concat", "width": 8, "num_bins": 24, "state_dict": net.state_dict()}, path)
-    (m,) = P.load_members([path])
+    (m,) = T.load_members([path])
     x = torch.rand(1, 3, 16, 24)
     with torch.no_grad():
         torch.testing.assert_close(m(x, x), net(x, x))
-        wide = P._load_net(str(path), 40)(x, x)  # the same weights with more bins
+        wide = T.load_net(str(path), 40)(x, x)  # the same weights with more bins
     assert wide.shape == (1, 40, 16, 24)

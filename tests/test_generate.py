@@ -16,7 +16,10 @@ import torch.nn.functional as F
 pytest.importorskip("PIL")
 from PIL import Image
 
-from midas_loss.offline.generate import GenerationSummary, generate_targets, load_ensemble, pad_to_multiple
+from midas_loss.offline.ensemble import load_ensemble
+from midas_loss.offline.generate import generate_targets
+from midas_loss.offline.inference import pad_to_multiple
+from midas_loss.offline.summary import GenerationSummary
 from midas_loss.io import (
     CacheFileError,
     image_to_tensor,
@@ -137,6 +140,22 @@ def cache_files(out: Path) -> list[Path]:
     return sorted(p for p in out.rglob("*") if p.is_file())
 
 
+def generate_args(lst: Path, root: Path, out: Path, spec: str, *extra: str) -> list[str]:
+    """``midas-loss generate`` arguments for a data set of :func:`make_dataset`."""
+    return [
+        "generate",
+        "--list",
+        str(lst),
+        "--root",
+        str(root),
+        "--out",
+        str(out),
+        "--ensemble",
+        spec,
+        *extra,
+    ]
+
+
 def run_cli(
     args: list[str], env_extra: dict[str, str] | None = None, **kw
 ) -> subprocess.CompletedProcess:
@@ -189,20 +208,7 @@ def test_cli_run_matches_direct_midas_target(data, tmp_path: Path) -> None:
     root, lst, spec = data
     out = tmp_path / "cache"
     r = run_cli(
-        [
-            "generate",
-            "--list",
-            str(lst),
-            "--root",
-            str(root),
-            "--out",
-            str(out),
-            "--ensemble",
-            spec,
-            "--workers",
-            "0",
-            "--no-progress",
-        ]
+        generate_args(lst, root, out, spec, "--workers", "0", "--no-progress")
     )
     assert r.returncode == 0, r.stderr
     assert "12 done, 0 skipped, 0 failed" in r.stderr
@@ -286,20 +292,7 @@ def test_misaligned_padding_would_be_caught(data) -> None:
 def test_resume_after_killed_run(data, reference: Path, tmp_path: Path) -> None:
     root, lst, spec = data
     out = tmp_path / "cache"
-    base = [
-        "generate",
-        "--list",
-        str(lst),
-        "--root",
-        str(root),
-        "--out",
-        str(out),
-        "--ensemble",
-        spec,
-        "--workers",
-        "0",
-        "--no-progress",
-    ]
+    base = generate_args(lst, root, out, spec, "--workers", "0", "--no-progress")
     r = run_cli(base, {"MIDAS_TEST_DIE_AFTER": "6"})  # killed while generating the 6th image
     assert r.returncode == 17, r.stderr
     partial = [f for f in cache_files(out) if f.suffix == ".npz"]
@@ -357,27 +350,10 @@ def test_dry_run_limit_settings_mismatch_and_overwrite(data, tmp_path: Path) -> 
         assert sum(s.mode_histogram) == s.valid_pixels == 2 * (20 * 27 - 1)  # (0, 0) is invalid
         assert s.mode_histogram[0] == 0
         assert 0 <= s.label_only_pixels <= s.valid_pixels
+        other = {"root": root, "progress": False, "log": lambda m: None, "target": {"radius": 2.0}}
         with pytest.raises(ValueError, match=r"other settings.*differs in hparams"):
-            generate_targets(
-                lst,
-                out,
-                spec,
-                root=root,
-                progress=False,
-                log=lambda m: None,
-                target={"radius": 2.0},
-            )
-        s = generate_targets(
-            lst,
-            out,
-            spec,
-            root=root,
-            progress=False,
-            log=lambda m: None,
-            target={"radius": 2.0},
-            limit=2,
-            overwrite=True,
-        )
+            generate_targets(lst, out, spec, **other)
+        s = generate_targets(lst, out, spec, **other, limit=2, overwrite=True)
     assert s.done == 2
     assert read_metadata(cache_files(out)[0])["settings"]["hparams"]["radius"] == 2.0
 
@@ -397,7 +373,7 @@ def test_failed_sample_is_reported_and_run_goes_on(data, tmp_path: Path) -> None
 
 
 def test_stats_definitions() -> None:
-    from midas_loss.offline.generate import _image_stats
+    from midas_loss.offline.summary import image_stats
 
     p = torch.zeros(3, 3, 1, 4)
     p[:, 2] = 1
@@ -405,7 +381,7 @@ def test_stats_definitions() -> None:
     p[0, :, 0, 1] = torch.tensor([0.7, 5.0, 0.9])  # label with members, no other mode
     p[0, :, 0, 2] = torch.tensor([0.5, 5.0, 0.9])  # label + another mode
     p[1, :, 0, 2] = torch.tensor([0.3, 9.0, 1.0])
-    hist, valid, label_only, isolated = _image_stats(p, 1.0, 0.8)  # pixel 3: invalid (empty)
+    hist, valid, label_only, isolated = image_stats(p, 1.0, 0.8)  # pixel 3: invalid (empty)
     assert hist == [0, 2, 1, 0] and valid == 3 and label_only == 2 and isolated == 1
 
 

@@ -101,3 +101,22 @@ def test_read_disparity_dispatch(tmp_path: Path) -> None:
         read_disparity(tmp_path / "x.exr")
     write_pfm(tmp_path / "p.bin", a)
     np.testing.assert_array_equal(read_disparity(tmp_path / "p.bin", fmt="pfm"), a)
+
+
+def test_missing_pillow_names_the_extra(tmp_path, monkeypatch) -> None:
+    import sys
+
+    import numpy as np
+
+    from midas_loss.io import read_disparity, read_image, read_kitti_disparity, write_kitti_disparity
+
+    monkeypatch.setitem(sys.modules, "PIL", None)  # "import PIL" now raises ImportError
+    png = tmp_path / "x.png"
+    for call in (
+        lambda: read_image(png),
+        lambda: read_kitti_disparity(png),
+        lambda: read_disparity(png),
+        lambda: write_kitti_disparity(png, np.ones((2, 2))),
+    ):
+        with pytest.raises(ImportError, match=r"midas-loss\[cli\]"):
+            call()

@@ -6,6 +6,7 @@ import pytest
 import torch
 from _dispatch import RecordSizes
 
+from midas_loss import official_label_correction
 from midas_loss.losses import (
     GWCNET_WEIGHTS,
     PCWNET_WEIGHTS,
@@ -16,7 +17,6 @@ from midas_loss.losses import (
     mixture_laplacian_ce,
 )
 from midas_loss.mixture import MIN_SCALE
-from midas_loss.presets import official_label_correction
 
 CUDA = torch.cuda.is_available()
 
@@ -386,7 +386,7 @@ def test_official_preset_reproduces_the_release():
         torch.testing.assert_close(per, per_ref, rtol=1e-10, atol=1e-12)
         got = MixtureLaplacianCE(32, preset="official", from_logits=from_logits)(x, params, disp)
         torch.testing.assert_close(got, per_ref.sum() / mask.sum(), rtol=1e-10, atol=1e-12)
-    # It is the presets module's correction followed by rendering.
+    # It is the release's label correction followed by rendering.
     corrected = official_label_correction(params, disp)
     assert torch.equal(corrected[:, 0, 1][torch.isfinite(disp)], disp[torch.isfinite(disp)])
     with pytest.raises(

@@ -12,7 +12,7 @@ from _reference import algorithm1, find_modes_reference
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-import midas_loss.modes as modes_mod
+from midas_loss.kernels import chunks
 from midas_loss import count_modes, find_modes
 from midas_loss.kernels.runtime import HAVE_NUMBA
 
@@ -113,7 +113,7 @@ def test_max_modes_keeps_first_in_extraction_order(backend: str) -> None:
 def test_chunking_does_not_change_results(monkeypatch: pytest.MonkeyPatch) -> None:
     vol = torch.from_numpy(random_volume(2, 40, 7, 5))
     whole = find_modes(vol)
-    monkeypatch.setattr(modes_mod, "CHUNK_ELEMENTS", 40 * 5)  # one row per chunk
+    monkeypatch.setattr(chunks, "MODES_ELEMENTS", 40 * 5)  # one row per chunk
     torch.testing.assert_close(find_modes(vol), whole)
 
 

@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import json
+import re
 
 import numpy as np
 import pytest
 import torch
 from _backends import BACKENDS
+from _official_reference import ref_cluster, ref_split
 from _reference import algorithm1, cluster_reference
 
 from midas_loss import MidasTarget, midas_target
@@ -117,12 +119,75 @@ class TestErrors:
             midas_target([a], torch.zeros(1, 2, 2))
 
 
-def test_official_preset_runs_the_release_rules() -> None:
-    from midas_loss.official.split_cluster import official_cluster_modes, official_find_modes
-
+def test_official_preset_matches_independent_reference() -> None:
     members = ensemble(3, 1, 48, 3, 4)
     disp = torch.from_numpy(RNG.uniform(1, 47, (1, 3, 4)))
+    disp[0, 2, 3] = float("nan")
     out = MidasTarget(preset="official")(members, disp)
-    modes = torch.cat([official_find_modes(m) for m in members], 1)
-    torch.testing.assert_close(out, official_cluster_modes(modes, disp))
-    assert out.shape[1] == 5  # the release's five slots
+    assert out.shape == (1, 5, 3, 3, 4)  # the release's five slots
+    modes = np.concatenate([ref_split(m) for m in members], 1)
+    ref = ref_cluster(torch.from_numpy(modes), disp)
+    np.testing.assert_allclose(out.numpy(), ref, atol=1e-9)
+    assert (out[0, :, 0, 2, 3] == 0).all()  # NaN label: empty slots only
+
+
+def test_official_knobs_reach_the_rules() -> None:
+    members = ensemble(2, 1, 40, 2, 3)
+    disp = torch.from_numpy(RNG.uniform(1, 39, (1, 2, 3)))
+    target = MidasTarget(preset="official", split_rounds=3, cluster_rounds=4, label_repeats=1)
+    out = target(members, disp)
+    assert out.shape == (1, 4, 3, 2, 3)
+    modes = np.concatenate([ref_split(m, rounds=3) for m in members], 1)
+    ref = ref_cluster(torch.from_numpy(modes), disp, reps=1, rounds=4)
+    np.testing.assert_allclose(out.numpy(), ref, atol=1e-9)
+
+
+def test_official_hparams_hold_only_its_knobs() -> None:
+    t = MidasTarget(preset="official", eps=2e-3, label_repeats=2)
+    blob = json.loads(json.dumps(t.hparams))
+    assert blob == {
+        "preset": "official",
+        "eps": 2e-3,
+        "radius": 3.0,
+        "min_pts": 2,
+        "label_weight": 1.0,
+        "label_scale": 0.8,
+        "split_rounds": 5,
+        "cluster_rounds": 5,
+        "label_repeats": 2,
+    }
+    paper = MidasTarget().hparams
+    assert set(paper) == {
+        "preset", "eps", "sigma", "radius", "min_pts", "label_weight", "label_scale",
+        "max_modes", "max_clusters", "drop_noise",
+    }
+    members, disp = ensemble(2, 1, 16, 2, 2), torch.full((1, 2, 2), 5.0, dtype=torch.float64)
+    torch.testing.assert_close(t(members, disp), midas_target(members, disp, **t.hparams))
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "named"),
+    [
+        ({"max_modes": 8}, "max_modes=8"),
+        ({"max_clusters": 4}, "max_clusters=4"),
+        ({"sigma": 0.01}, "sigma=0.01"),
+        ({"drop_noise": False}, "drop_noise=False"),
+        ({"backend": "torch"}, "backend='torch'"),
+        ({"max_modes": 8, "sigma": 0.01}, "sigma=0.01, max_modes=8"),
+    ],
+)
+def test_official_rejects_paper_arguments(kwargs, named) -> None:
+    msg = rf"preset='official': expected the defaults .* got {re.escape(named)}$"
+    with pytest.raises(ValueError, match=msg):
+        MidasTarget(preset="official", **kwargs)
+    with pytest.raises(ValueError, match=msg):
+        midas_target([torch.rand(1, 8, 2, 2)], torch.ones(1, 2, 2), preset="official", **kwargs)
+
+
+@pytest.mark.parametrize("kwargs", [{"split_rounds": 4}, {"cluster_rounds": 6}, {"label_repeats": 2}])
+def test_paper_rejects_official_arguments(kwargs) -> None:
+    (name, value), = kwargs.items()
+    with pytest.raises(ValueError, match=rf"preset='paper': expected the defaults .* got {name}={value}$"):
+        MidasTarget(**kwargs)
+    with pytest.raises(ValueError, match=rf"got {name}={value}$"):
+        midas_target([torch.rand(1, 8, 2, 2)], torch.ones(1, 2, 2), **kwargs)

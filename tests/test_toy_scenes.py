@@ -1,4 +1,4 @@
-"""Tests of the procedural stereo scenes (midas_loss.toy.scenes).
+"""Tests of the procedural stereo scenes (midas_loss.toy: geometry, rendering, sampling, scenes).
 
 Geometry is checked against a per-pixel reference written here from the description in the
 module docstring (plain Python loops, independent point-in-shape tests; polygons by the
@@ -16,7 +16,7 @@ import torch
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from midas_loss.toy.scenes import (
+from midas_loss.toy import (
     Photometric,
     Plane,
     Scene,

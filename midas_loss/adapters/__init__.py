@@ -4,9 +4,14 @@
   rebinding its regression in the model's module namespace (no model file is edited).
 * :mod:`~midas_loss.adapters.heads`: head layouts (pairing, weights) and the loss that replaces
   the smooth-L1 with :class:`~midas_loss.MixtureLaplacianCE` / :class:`~midas_loss.LaplacianCE`.
-* :mod:`~midas_loss.adapters.psmnet`, :mod:`~midas_loss.adapters.gwcnet`,
-  :mod:`~midas_loss.adapters.pcwnet`: per-repository glue (``setup`` for patched training
-  scripts, ``member`` for ``midas-loss generate --ensemble``, opt-in ``cpu_compat``).
+* :mod:`~midas_loss.adapters.repositories`: one table of per-repository constants (pinned
+  commit, model module, regression, head layout, CPU quirks) and the one implementation of the
+  glue (``setup`` for patched training scripts, ``member`` for ``midas-loss generate
+  --ensemble``, opt-in ``cpu_compat``); :mod:`~midas_loss.adapters.psmnet`,
+  :mod:`~midas_loss.adapters.gwcnet`, :mod:`~midas_loss.adapters.pcwnet` bind one entry each.
+* :mod:`~midas_loss.adapters.data` (cached targets in the upstream loaders),
+  :mod:`~midas_loss.adapters.training`, :mod:`~midas_loss.adapters.member`,
+  :mod:`~midas_loss.adapters.upstream`, :mod:`~midas_loss.adapters.compat`: the pieces.
 * ``python -m midas_loss.adapters apply|revert {psmnet,gwcnet,pcwnet} PATH``: the patches under
   the repository's top-level ``adapters/`` folder (see ``adapters/README.md``).
 
@@ -15,8 +20,8 @@ The library never imports this package.
 
 from __future__ import annotations
 
-from ._common import collate, load_crop, target_file
 from .capture import VolumeCapture, capture_volumes
+from .data import collate, load_crop, target_file
 from .heads import (
     GWCNET_LAYOUT,
     LAYOUTS,

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import sys
 
-from ._patching import main
+from .patching import main
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -12,7 +12,9 @@ from collections.abc import Sequence
 from dataclasses import replace
 from typing import Any
 
-from ..toy.pipeline import METHODS, PRESETS, DemoConfig, run_pipeline
+from ..toy.config import METHODS, PRESETS, DemoConfig
+from ..toy.pipeline import run_pipeline
+from .options import add_shared_options
 
 __all__ = ["add_arguments", "config_from_args", "main", "run_from_args"]
 
@@ -68,8 +70,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     )
     p.add_argument("--no-full", action="store_true", help="skip the full-resolution evaluation")
     p.add_argument("--no-figures", action="store_true")
-    p.add_argument("--no-progress", action="store_true")
-    p.add_argument("--dry-run", action="store_true", help="print the plan and estimate only")
+    add_shared_options(
+        p, "no-progress", "dry-run", no_progress=None, dry_run="print the plan and estimate only"
+    )
     return p
 
 

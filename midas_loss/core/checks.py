@@ -18,12 +18,12 @@ from typing import Any
 import torch
 from torch import Tensor
 
-__all__: list[str] = []  # private module
+__all__: list[str] = []  # internal API: imported by module path, not re-exported
 
 FLOATING = (torch.float16, torch.bfloat16, torch.float32, torch.float64)
 
 
-def _shape(t: Tensor) -> str:
+def shape_of(t: Tensor) -> str:
     return "(" + ", ".join(str(s) for s in t.shape) + ")"
 
 
@@ -48,7 +48,7 @@ def check_floating(name: str, value: Any) -> Tensor:
 def check_rank(name: str, t: Tensor, rank: int, layout: str) -> Tensor:
     """A tensor of exactly ``rank`` dimensions; ``layout`` names them, e.g. ``"(B, D, H, W)"``."""
     if t.dim() != rank:
-        raise ValueError(f"{name}: expected a {rank}-D tensor {layout}, got shape {_shape(t)}")
+        raise ValueError(f"{name}: expected a {rank}-D tensor {layout}, got shape {shape_of(t)}")
     return t
 
 
@@ -75,7 +75,7 @@ def check_volume(name: str, value: Any, *, check_values: bool = True) -> Tensor:
     """A probability volume (B, D, H, W): floating, finite and non-negative, D >= 1."""
     t = check_rank(name, check_floating(name, value), 4, "(B, D, H, W)")
     if t.shape[1] < 1:
-        raise ValueError(f"{name}: expected at least one disparity bin (D >= 1), got shape {_shape(t)}")
+        raise ValueError(f"{name}: expected at least one disparity bin (D >= 1), got shape {shape_of(t)}")
     if check_values:
         check_finite(name, t)
         check_nonnegative_values(name, t)
@@ -86,7 +86,7 @@ def check_logits(name: str, value: Any, *, check_values: bool = False) -> Tensor
     """A logit volume (B, D, H, W): floating; finite when ``check_values``."""
     t = check_rank(name, check_floating(name, value), 4, "(B, D, H, W)")
     if t.shape[1] < 1:
-        raise ValueError(f"{name}: expected at least one disparity bin (D >= 1), got shape {_shape(t)}")
+        raise ValueError(f"{name}: expected at least one disparity bin (D >= 1), got shape {shape_of(t)}")
     if check_values:
         check_finite(name, t)
     return t
@@ -97,7 +97,7 @@ def check_params(name: str, value: Any) -> Tensor:
     t = check_rank(name, check_floating(name, value), 5, "(B, K, 3, H, W)")
     if t.shape[2] != 3:
         raise ValueError(
-            f"{name}: expected 3 channels (w, mu, b) in dim 2 of (B, K, 3, H, W), got shape {_shape(t)}"
+            f"{name}: expected 3 channels (w, mu, b) in dim 2 of (B, K, 3, H, W), got shape {shape_of(t)}"
         )
     return t
 
@@ -109,7 +109,7 @@ def check_disparity(name: str, value: Any, batch: int, height: int, width: int) 
     expected = (batch, height, width)
     if tuple(t.shape) != expected:
         raise ValueError(
-            f"{name}: expected shape (B, H, W) = {expected}, got {_shape(t)}"
+            f"{name}: expected shape (B, H, W) = {expected}, got {shape_of(t)}"
         )
     return t
 
@@ -121,7 +121,7 @@ def check_mask(name: str, value: Any, batch: int, height: int, width: int) -> Te
         raise TypeError(f"{name}: expected a torch.bool tensor, got dtype {t.dtype}")
     expected = (batch, height, width)
     if tuple(t.shape) != expected:
-        raise ValueError(f"{name}: expected shape (B, H, W) = {expected}, got {_shape(t)}")
+        raise ValueError(f"{name}: expected shape (B, H, W) = {expected}, got {shape_of(t)}")
     return t
 
 
@@ -187,7 +187,7 @@ def check_members(name: str, value: Any, *, check_values: bool = True) -> list[T
         if value.dim() == 4:
             raise ValueError(
                 f"{name}: expected a sequence of M volumes (B, D, H, W) or one (M, B, D, H, W) "
-                f"tensor, got a single 4-D tensor of shape {_shape(value)}; wrap it in a list"
+                f"tensor, got a single 4-D tensor of shape {shape_of(value)}; wrap it in a list"
             )
         check_rank(name, check_floating(name, value), 5, "(M, B, D, H, W)")
         members = list(value.unbind(0))
@@ -206,8 +206,8 @@ def check_members(name: str, value: Any, *, check_values: bool = True) -> list[T
     for i, m in enumerate(members[1:], start=1):
         if m.shape != first.shape:
             raise ValueError(
-                f"{name}[{i}]: expected the shape of {name}[0], (B, D, H, W) = {_shape(first)}, "
-                f"got {_shape(m)}"
+                f"{name}[{i}]: expected the shape of {name}[0], (B, D, H, W) = {shape_of(first)}, "
+                f"got {shape_of(m)}"
             )
         if m.device != first.device:
             raise ValueError(f"{name}[{i}]: expected device {first.device}, got {m.device}")
@@ -221,10 +221,92 @@ def check_image_pair(left: Any, right: Any, *, channels: int = 3) -> tuple[Tenso
     lt = check_rank("left", check_floating("left", left), 4, layout)
     rt = check_rank("right", check_floating("right", right), 4, layout)
     if lt.shape[1] != channels:
-        raise ValueError(f"left: expected {channels} channels {layout}, got shape {_shape(lt)}")
+        raise ValueError(f"left: expected {channels} channels {layout}, got shape {shape_of(lt)}")
     if rt.shape != lt.shape:
-        raise ValueError(f"right: expected the shape of left, {_shape(lt)}, got {_shape(rt)}")
+        raise ValueError(f"right: expected the shape of left, {shape_of(lt)}, got {shape_of(rt)}")
     if rt.dtype != lt.dtype:
         raise TypeError(f"right: expected the dtype of left, {lt.dtype}, got {rt.dtype}")
     check_same_device(("left", "right"), (lt, rt))
     return lt, rt
+
+
+# ----------------------------------------------------------------- losses' inputs
+
+
+def check_predictions(pred: Any, from_logits: bool, num_bins: int | None) -> list[Tensor]:
+    """``pred`` as a non-empty list of volumes of one shape and device.
+
+    Shape:
+        - pred: (B, D, H, W) or a sequence of them
+        - output: a list of (B, D, H, W)
+    """
+    if isinstance(pred, Tensor):
+        items, names = [pred], ["pred"]
+    elif isinstance(pred, Sequence) and not isinstance(pred, (str, bytes)):
+        items = list(pred)
+        names = [f"pred[{i}]" for i in range(len(items))]
+        if not items:
+            raise ValueError(
+                "pred: expected a volume (B, D, H, W) or a non-empty sequence of them, got an empty sequence"
+            )
+    else:
+        raise TypeError(
+            f"pred: expected a torch.Tensor (B, D, H, W) or a sequence of them, got {type(pred).__name__}"
+        )
+    check = check_logits if from_logits else check_volume
+    for name, p in zip(names, items, strict=True):
+        check(name, p, check_values=False)
+    first = items[0]
+    if num_bins is not None and first.shape[1] != num_bins:
+        raise ValueError(
+            f"{names[0]}: expected D = num_bins = {num_bins} bins in dim 1 of (B, D, H, W), "
+            f"got shape {shape_of(first)}"
+        )
+    for name, p in zip(names[1:], items[1:], strict=True):
+        if p.shape != first.shape:
+            raise ValueError(
+                f"{name}: expected the shape of {names[0]}, (B, D, H, W) = {shape_of(first)}, got {shape_of(p)}"
+            )
+    check_same_device(names, items)
+    return items
+
+
+def check_weights(weights: Any, n: int) -> list[float]:
+    """One deep-supervision weight per prediction (``None``: all 1)."""
+    if weights is None:
+        return [1.0] * n
+    if isinstance(weights, (str, bytes)) or not isinstance(weights, Sequence):
+        raise TypeError(
+            f"weights: expected a sequence of numbers (one per prediction), got {type(weights).__name__}"
+        )
+    check_length("weights", weights, n, "prediction in pred")
+    return [float(check_number(f"weights[{i}]", x)) for i, x in enumerate(weights)]
+
+
+def check_target(target: Any, pred_shape: tuple[int, int, int, int]) -> Tensor:
+    """Mode parameters or a dense target distribution matching the predictions' shape.
+
+    Shape:
+        - target: (B, K, 3, H, W) or (B, D, H, W)
+        - pred_shape: (B, D, H, W)
+    """
+    b_, d, h, w = pred_shape
+    target = check_floating("target", check_tensor("target", target))
+    if target.dim() not in (4, 5):
+        raise ValueError(
+            "target: expected mode parameters (B, K, 3, H, W) or a dense distribution "
+            f"(B, D, H, W), got shape {shape_of(target)}"
+        )
+    if target.dim() == 5:
+        check_params("target", target)
+        if (target.shape[0], target.shape[3], target.shape[4]) != (b_, h, w):
+            raise ValueError(
+                f"target: expected mode parameters (B, K, 3, H, W) with (B, H, W) = {(b_, h, w)} "
+                f"as in pred, got shape {shape_of(target)}"
+            )
+    elif tuple(target.shape) != (b_, d, h, w):
+        raise ValueError(
+            f"target: expected a dense distribution of the shape of pred, (B, D, H, W) = "
+            f"{(b_, d, h, w)}, got shape {shape_of(target)}"
+        )
+    return target

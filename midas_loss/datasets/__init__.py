@@ -19,7 +19,8 @@ from ..core.checks import check_choice
 from ._base import REGIONS, EvalSample, Region, StereoBenchmark
 from .eth3d import ETH3D
 from .kitti import KITTI2012, KITTI2015
-from .middlebury import Middlebury, Resolution, halve_block_mean
+from .halving import halve_block_mean, halve_disparity
+from .middlebury import Middlebury, Resolution
 
 __all__ = [
     "DATASETS",
@@ -36,6 +37,7 @@ __all__ = [
     "dataset_names",
     "get_dataset",
     "halve_block_mean",
+    "halve_disparity",
 ]
 
 #: Registry name -> reader class, in the paper's column order.

@@ -15,11 +15,14 @@ sub-folder holding ``im0.png``. The paper evaluates the official half-resolution
 
 Half resolution from full-resolution data (``half_from_full=True``, reading ``trainingF``):
 the official H files are the reference and should be preferred; when only F is at hand, each
-H pixel is made from the 2x2 block of F pixels it covers (a trailing odd row/column is dropped):
+H pixel is made from the 2x2 block of F pixels it covers, by the rule of
+:mod:`midas_loss.datasets.halving` (a trailing odd row/column is dropped):
 
-* images: the block mean of each channel, rounded half up, ``(a + b + c + d + 2) // 4``;
+* images: the block mean of each channel, rounded half up, ``(a + b + c + d + 2) // 4``
+  (:func:`~midas_loss.datasets.halving.halve_block_mean`);
 * disparity: the block mean divided by 2 when all four F disparities are valid (finite, > 0),
-  otherwise invalid;
+  otherwise invalid (:func:`~midas_loss.datasets.halving.halve_disparity`, computed in
+  float64, no spread rule);
 * non-occlusion mask: true only when all four F pixels are non-occluded (255).
 
 This keeps only blocks that are entirely valid (conservative at depth edges), so its numbers
@@ -32,6 +35,7 @@ import os
 from typing import ClassVar, Literal
 
 import numpy as np
+import torch
 
 from ..core.checks import check_choice
 from ..io.pfm import read_pfm
@@ -44,8 +48,9 @@ from ._base import (
     require_file,
     scene_names,
 )
+from .halving import halve_block_mean, halve_disparity
 
-__all__ = ["Middlebury", "Resolution", "halve_block_mean"]
+__all__ = ["Middlebury", "Resolution"]
 
 Resolution = Literal["F", "H", "Q"]
 
@@ -70,28 +75,6 @@ def scan_scenes(dataset: str, folder: str, root: str, region: Region) -> list[_F
             require_file(dataset, mask, "non-occlusion mask", s)
         out.append(_Files(s, left, right, gt, mask if region == "noc" else None))
     return out
-
-
-def halve_block_mean(image: np.ndarray) -> np.ndarray:
-    """Halve an 8-bit image by 2x2 block means, rounded half up (odd trailing row/col dropped).
-
-    Shape:
-        - image: (H, W, C) or (H, W)
-        - output: (H // 2, W // 2, C) or (H // 2, W // 2)
-    """
-    h, w = image.shape[0] // 2 * 2, image.shape[1] // 2 * 2
-    a = image[:h, :w].astype(np.int32)
-    s = a[0::2, 0::2] + a[1::2, 0::2] + a[0::2, 1::2] + a[1::2, 1::2]
-    return ((s + 2) // 4).astype(np.uint8)
-
-
-def _halve_disparity(disp: np.ndarray) -> np.ndarray:
-    h, w = disp.shape[0] // 2 * 2, disp.shape[1] // 2 * 2
-    d = disp[:h, :w].astype(np.float64)
-    blocks = (d[0::2, 0::2], d[1::2, 0::2], d[0::2, 1::2], d[1::2, 1::2])
-    ok = np.logical_and.reduce([np.isfinite(b) & (b > 0) for b in blocks])
-    mean = np.where(ok, sum(np.where(ok, b, 0.0) for b in blocks) / 8.0, np.nan)  # /4, then /2
-    return mean.astype(np.float32)
 
 
 def _halve_mask(mask: np.ndarray) -> np.ndarray:
@@ -165,7 +148,7 @@ class Middlebury(StereoBenchmark):
         s = super().__getitem__(index)
         if not self.half_from_full:
             return s
-        disp = _halve_disparity(s.disp)
+        disp = halve_disparity(torch.from_numpy(np.array(s.disp)), accumulate=torch.float64).numpy()
         valid = np.isfinite(disp)
         if self.region == "noc":
             # the full-resolution valid mask is (finite GT) & nocc; halve nocc alone

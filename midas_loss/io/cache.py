@@ -1,6 +1,6 @@
 """The target cache: one file per image holding its mode parameters (K, 3, H, W) and metadata.
 
-Format (chosen by measurement, see ``benchmarks/cache_table.py``): a compressed NumPy ``.npz``
+Format (chosen by measurement, see ``benchmarks/cache_table.py`` and the docs): a compressed NumPy ``.npz``
 (a zip of ``.npy`` members, DEFLATE) with
 
 * ``arr``: the parameters (K, 3, H, W), channels (w, mu, b), float16 by default (float32
@@ -10,21 +10,19 @@ Format (chosen by measurement, see ``benchmarks/cache_table.py``): a compressed 
   all target hyper-parameters, number of bins, ensemble description, image size, generation
   settings. Authors' files have no ``meta`` (:func:`read_metadata` returns ``None``).
 
-Measured with ``benchmarks/cache_table.py`` (real ``MidasTarget`` output on synthetic
-volumes, one core): DEFLATE level 6 stores a target about 10× smaller than raw (≈1.3 MB per
-540×960 image with K = 4, against 12.4 MB raw; 5-6× on noisier parameter maps) and decodes it
-in ≈45 ms; byte-shuffling gains ~6 % at twice the crop time, LZMA/bz2 gain ≤12 % at 3-6× the
-read time, and a raw ``.npy`` reads 4× faster but would need ~440 GB instead of ~45 GB for the
-35,454 SceneFlow pairs. ``compresslevel=0`` stores uncompressed for users who prefer speed.
+DEFLATE level 6 is the default; ``compresslevel=0`` stores uncompressed for users who prefer
+read speed to disk space.
 
 Writes are atomic: the file is written to a temporary file in the destination folder, flushed
 and fsync'ed, then renamed over the destination (``os.replace``); a crash leaves either the old
 file, no file, or an ignorable ``.<name>.<random>.tmp`` file, never a partial cache file. The zip
 entries carry a fixed timestamp, so the same parameters and metadata always give the same bytes.
 
-:func:`load_target` with a ``crop`` streams the DEFLATE data and keeps only the cropped rows and
-columns, so its memory is that of the crop (DEFLATE cannot seek, so the time is that of a full
-decode).
+:func:`load_target` with a ``crop`` decompresses the whole ``arr`` entry (DEFLATE cannot
+seek: the rows above and below the window are decoded and discarded in 1 MiB steps, and the
+entry is read to its end so that zipfile checks the CRC), so its time is that of a full decode.
+Only the window is kept: its memory is the crop's rows at full width for one (w, mu, b) plane,
+a 1 MiB buffer and the output.
 """
 
 from __future__ import annotations
@@ -272,7 +270,8 @@ def load_target(
     Args:
         path: The cache file.
         crop: Optional window ``(top, left, height, width)`` in image pixels. Only the window is
-            kept while the data is decoded (peak memory is the window plus a 1 MB buffer).
+            kept while the data is decoded (all of it is still decompressed: the time is that
+            of a full read; peak memory is the window's rows plus a 1 MiB buffer).
 
     Returns:
         float32 parameters (w, mu, b).

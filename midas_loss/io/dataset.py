@@ -12,6 +12,7 @@ from torch import Tensor
 from torch.utils.data import Dataset
 
 from ..core.checks import check_choice, check_number, check_optional_int
+from ..core.slots import pad_slots
 from .cache import CACHE_SUFFIX, load_target, read_target_shape
 from .crops import random_crop_offset
 from .filelist import StereoSample, cache_path_for, read_filelist
@@ -290,10 +291,7 @@ class StereoTargetDataset(Dataset):
             k = target.shape[0]
             if k > self.num_slots:
                 raise ValueError(f"{path}: has {k} slots, more than num_slots={self.num_slots}")
-            if k < self.num_slots:
-                pad = torch.zeros(self.num_slots - k, 3, ch, cw)
-                pad[:, 2] = 1.0
-                target = torch.cat((target, pad), 0)
+            target = pad_slots(target, self.num_slots)
 
         def img(a: np.ndarray) -> Tensor:
             crop = np.ascontiguousarray(a[top : top + ch, lft : lft + cw])

@@ -3,13 +3,14 @@ dispatcher over the disparity formats the stereo datasets use.
 
 Invalid disparities are returned as non-finite values, the package-wide convention
 (``NaN`` by default for KITTI PNGs, whose 0 marks a pixel without ground truth). Pillow is
-needed for PNG/JPEG (``pip install midas-loss[cli]``); it is imported on first use.
+needed for PNG/JPEG (the ``cli`` or ``demo`` extra: ``pip install "midas-loss[cli]"``); it is
+imported on first use, and the functions that need it raise an ImportError naming the extra.
 """
 
 from __future__ import annotations
 
 import os
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -34,12 +35,13 @@ IMAGENET_MEAN: tuple[float, float, float] = (0.485, 0.456, 0.406)
 IMAGENET_STD: tuple[float, float, float] = (0.229, 0.224, 0.225)
 
 
-def _pil():
+def _pil() -> Any:
     try:
         from PIL import Image
-    except ImportError as e:  # pragma: no cover - exercised only without pillow
+    except ImportError as e:
         raise ImportError(
-            "reading PNG/JPEG files needs Pillow: pip install pillow (or midas-loss[cli])"
+            'reading and writing PNG/JPEG files needs Pillow: pip install "midas-loss[cli]" '
+            '(or "midas-loss[demo]", or pillow itself)'
         ) from e
     return Image
 
@@ -50,11 +52,16 @@ def read_image(path: str | os.PathLike[str]) -> np.ndarray:
     Grey or palette images are converted to RGB and an alpha channel is dropped, as the
     upstream stereo loaders do (``Image.convert("RGB")``).
 
+    Needs Pillow: ``pip install "midas-loss[cli]"`` (or ``[demo]``).
+
     Args:
         path: The file.
 
     Returns:
         uint8 array.
+
+    Raises:
+        ImportError: Pillow is not installed (the message names the extra to install).
 
     Shape:
         - output: (H, W, 3)
@@ -101,6 +108,8 @@ def read_kitti_disparity(
 
     The stored integer is ``round(256 * disparity)``; 0 marks a pixel without ground truth.
 
+    Needs Pillow: ``pip install "midas-loss[cli]"`` (or ``[demo]``).
+
     Args:
         path: The file (a 16-bit greyscale PNG).
         invalid: Value given to the pixels stored as 0. Default ``NaN`` (non-finite, the
@@ -110,6 +119,7 @@ def read_kitti_disparity(
         float32 disparity in pixels.
 
     Raises:
+        ImportError: Pillow is not installed (the message names the extra to install).
         ValueError: The PNG is not a single-channel 16-bit image (an 8-bit PNG would be
             silently misread by the /256 convention).
 
@@ -143,9 +153,14 @@ def write_kitti_disparity(path: str | os.PathLike[str], disp: np.ndarray) -> Non
     Non-finite and non-positive disparities are written as 0 (invalid); values are clipped to
     the largest representable disparity, 65535 / 256 ≈ 256 px.
 
+    Needs Pillow: ``pip install "midas-loss[cli]"`` (or ``[demo]``).
+
     Args:
         path: Destination file.
         disp: Disparity in pixels.
+
+    Raises:
+        ImportError: Pillow is not installed (the message names the extra to install).
 
     Shape:
         - disp: (H, W)
@@ -170,10 +185,14 @@ def read_disparity(path: str | os.PathLike[str], *, fmt: DispFormat = "auto") ->
         path: The file.
         fmt: ``"pfm"`` (SceneFlow, Middlebury; values as stored, so Middlebury's ``inf``
             stays the invalid mark), ``"png"`` (KITTI 16-bit, 0 -> ``NaN``), ``"npy"`` (a 2-D
-            array), or ``"auto"`` to choose by the file extension.
+            array), or ``"auto"`` to choose by the file extension. ``"png"`` needs Pillow
+            (``pip install "midas-loss[cli]"`` or ``[demo]``).
 
     Returns:
         float32 disparity in pixels; invalid pixels are non-finite (PNG) or as stored.
+
+    Raises:
+        ImportError: A PNG and Pillow is not installed (the message names the extra).
 
     Shape:
         - output: (H, W)

@@ -4,8 +4,9 @@ Every vectorized torch code path (Algorithm 1, clustering, the official preset, 
 fused loss, the DME) processes its volume in pieces of at most ``budget`` elements, where
 ``per_row`` is the number of work-space elements one image row needs. Pieces are whole-batch
 row ranges when one row of every image fits, else row ranges of one image at a time. The
-budgets themselves are each caller's (they depend on how many temporaries per element it
-keeps); on accelerators they are larger, to launch fewer kernels.
+budgets below are the only ones (each depends on how many temporaries per element its caller
+keeps); on accelerators they are larger, to launch fewer kernels. The callers read them as
+``chunks.NAME`` at call time, so a test may patch them here.
 """
 
 from __future__ import annotations
@@ -14,7 +15,35 @@ from collections.abc import Iterator
 
 import torch
 
-__all__ = ["budget_for", "chunk_slices", "row_ranges", "rows_per_chunk"]
+__all__ = [
+    "CLUSTER_POINTS",
+    "DME_CPU_ELEMENTS",
+    "DME_DEVICE_ELEMENTS",
+    "MODES_ELEMENTS",
+    "MODES_MIN_CHUNKS",
+    "RENDER_CPU_ELEMENTS",
+    "RENDER_DEVICE_ELEMENTS",
+    "budget_for",
+    "chunk_slices",
+    "row_ranges",
+    "rows_per_chunk",
+]
+
+#: Algorithm 1 (torch code): volume elements (B * D * rows * W) of one row chunk.
+MODES_ELEMENTS: int = 1 << 21
+#: Algorithm 1 (torch code): at least this many row chunks per volume (caps the work space at
+#: about 2.5x the input on small volumes, ~35 bytes per chunk element).
+MODES_MIN_CHUNKS: int = 8
+#: Clustering (torch code): point-pixels (B * (N + 1) * rows * W) of one row chunk.
+CLUSTER_POINTS: int = 1 << 22
+#: Rendering and the fused mixture CE on CPU: (B, K, D, rows, W) elements per worker thread.
+RENDER_CPU_ELEMENTS: int = 1 << 21
+#: Rendering and the fused mixture CE on accelerators: (B, K, D, rows, W) elements.
+RENDER_DEVICE_ELEMENTS: int = 1 << 25
+#: DME on CPU: volume elements of one chunk (its ~20 passes then run from cache).
+DME_CPU_ELEMENTS: int = 1 << 20
+#: DME on accelerators: volume elements of one chunk (caps the temporaries' memory).
+DME_DEVICE_ELEMENTS: int = 1 << 26
 
 
 def budget_for(device: torch.device, cpu: int, accelerator: int) -> int:

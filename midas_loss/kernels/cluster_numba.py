@@ -1,4 +1,4 @@
-"""Compiled CPU kernel for :func:`midas_loss.cluster_modes` (private; needs numba).
+"""Compiled CPU kernel for :func:`midas_loss.cluster_modes` (internal API; needs numba).
 
 Same result as the vectorized torch code in :mod:`midas_loss.clustering`, bit for bit: the
 same neighbourhood tests in the compute dtype, the same stable order of the points (mu, then
@@ -25,10 +25,13 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .jit import njit, prange
-from .runtime import as_array, run, scalar
+from ..core.slots import EMPTY_SLOT, fill_empty
+from .runtime import as_array, njit, prange, run, scalar
 
-__all__: list[str] = []  # private module
+__all__ = ["EMPTY_B", "EMPTY_MU", "EMPTY_W", "FIRST_SLOTS", "GATHER_BLOCK", "cluster_numba"]
+
+#: (w, mu, b) of an empty slot, as module-level constants the compiled kernel can read.
+EMPTY_W, EMPTY_MU, EMPTY_B = EMPTY_SLOT
 
 #: Slots written by the first pass when ``max_clusters`` is None (see the module docstring).
 FIRST_SLOTS = 16
@@ -313,14 +316,14 @@ def _cluster_kernel(
                     res[j, 1, x] = lab if c == label_c else tmu[c] / cnt[c]
                     res[j, 2, x] = tb[c] / cnt[c]
                 else:
-                    res[j, 0, x] = 0
-                    res[j, 1, x] = 0
-                    res[j, 2, x] = 1
+                    res[j, 0, x] = EMPTY_W
+                    res[j, 1, x] = EMPTY_MU
+                    res[j, 2, x] = EMPTY_B
                 if redo_above >= 0:  # only some pixels: write them directly
                     for ch in range(3):
                         out[b, j, ch, y, x] = res[j, ch, x]
         if redo_above < 0:
-            # Whole rows at once: writing the K' * 3 output planes pixel by pixel is ~2x slower.
+            # Whole rows at once: cheaper than writing the K' * 3 output planes pixel by pixel.
             for j in range(k_out):
                 for ch in range(3):
                     out[b, j, ch, y, :] = res[j, ch, :]
@@ -370,7 +373,6 @@ def cluster_numba(
     full = torch.empty(b_, k_out, 3, h, w, dtype=dt)
     full[:, :slots] = out
     del out
-    full[:, slots:, :2] = 0
-    full[:, slots:, 2] = 1
+    fill_empty(full[:, slots:], dim=2)
     run(_cluster_kernel, pts_a, label_a, *scalars, slots, as_array(full), counts)
     return full

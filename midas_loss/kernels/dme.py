@@ -1,6 +1,6 @@
 """Vectorized kernel of the dominant-modal estimator (DME, ADL, CVPR 2024).
 
-Private helpers of :func:`midas_loss.estimators.dme`. Everything works on whole volumes
+The kernel behind :func:`midas_loss.estimators.dme` (internal API). Everything works on whole volumes
 (B, D, H, W) with per-pixel mode bounds of shape (B, 1, H, W); no per-pixel Python loop, no
 branch on tensor data, no host synchronisation.
 
@@ -18,25 +18,21 @@ and the temporaries stay a few MiB whatever the volume's size.
 
 from __future__ import annotations
 
-from collections.abc import Iterator
-
 import torch
 from torch import Tensor
 
-__all__: list[str] = []  # private module
+from ..core.dtypes import index_dtype
+from . import chunks
 
-# Elements of one chunk of the volume: about 4 MiB of float32, so that the ~20 passes over a
-# chunk run from cache on a CPU (about 1.6x faster than whole volumes at (1, 192, 256, 512)
-# with float32 windows, measured on a 2-core machine), and the temporaries stay small. Accelerators take much larger chunks (fewer kernel launches); the
-# bound there only caps the temporaries' memory.
-CPU_CHUNK = 1 << 20
-DEVICE_CHUNK = 1 << 26
-
-
-def index_dtype(num_bins: int) -> torch.dtype:
-    """The smallest signed integer dtype that holds bin indices 0..num_bins (shape-based)."""
-    # 2 * index - left - right must fit too (the lopsidedness test).
-    return torch.int16 if num_bins <= 8192 else torch.int32
+__all__ = [
+    "blur_dtype",
+    "box_sum5",
+    "dominant_modal",
+    "dominant_modal_chunked",
+    "in_window",
+    "mode_window",
+    "moments",
+]
 
 
 def box_sum5(x: Tensor) -> Tensor:
@@ -74,10 +70,11 @@ def mode_window(blur: Tensor) -> tuple[Tensor, Tensor]:
 
     Shape:
         - blur: (B, D, H, W), D >= 2
-        - lo, hi: (B, 1, H, W), in the integer dtype of :func:`index_dtype`
+        - lo, hi: (B, 1, H, W), in ``index_dtype(2 * D)``
+            (:func:`midas_loss.core.dtypes.index_dtype`: ``2 a - l - r`` must fit)
     """
     d = blur.shape[1]
-    idt = index_dtype(d)
+    idt = index_dtype(2 * d)
     a = blur.argmax(1, keepdim=True).to(idt)
     ramp = torch.arange(1, d, dtype=idt, device=blur.device).view(1, d - 1, 1, 1)
     left, right = blur[:, :-1], blur[:, 1:]
@@ -176,22 +173,6 @@ def dominant_modal(x: Tensor, compute_dtype: torch.dtype) -> Tensor:
     return torch.where(torch.maximum(mass1, mass2) > 0, estimate, offset)
 
 
-def chunks(batch: int, height: int, per_row: int, budget: int) -> Iterator[tuple[slice, slice]]:
-    """(batch, row) slices covering a (B, ., H, .) volume with about ``budget`` elements each
-    (``per_row`` elements per image row); shape-based only."""
-    if batch * height * per_row <= budget:
-        yield slice(None), slice(None)
-    elif batch * per_row <= budget:
-        rows = budget // (batch * per_row)
-        for top in range(0, height, rows):
-            yield slice(None), slice(top, top + rows)
-    else:
-        rows = max(1, budget // per_row)
-        for image in range(batch):
-            for top in range(0, height, rows):
-                yield slice(image, image + 1), slice(top, top + rows)
-
-
 def dominant_modal_chunked(x: Tensor, compute_dtype: torch.dtype) -> Tensor:
     """:func:`dominant_modal` over chunks of rows (each converted to its dtypes on the fly). The
     windows are per pixel, so the chunks only move the last bits of the mass and moment sums
@@ -202,8 +183,8 @@ def dominant_modal_chunked(x: Tensor, compute_dtype: torch.dtype) -> Tensor:
         - output: (B, H, W), in ``compute_dtype``
     """
     b, d, h, w = x.shape
-    budget = CPU_CHUNK if x.device.type == "cpu" else DEVICE_CHUNK
-    parts = list(chunks(b, h, d * w, budget))
+    budget = chunks.budget_for(x.device, chunks.DME_CPU_ELEMENTS, chunks.DME_DEVICE_ELEMENTS)
+    parts = list(chunks.chunk_slices(b, h, d * w, budget))
     if len(parts) == 1:
         return dominant_modal(x, compute_dtype)
     out = x.new_empty((b, h, w), dtype=compute_dtype)

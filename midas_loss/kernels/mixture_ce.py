@@ -1,16 +1,16 @@
-"""The autograd Function behind the cross-entropy losses (private).
+"""The autograd Function behind the cross-entropy losses (internal API).
 
 It computes, for N predictions of one shape and one target, the per-pixel cross-entropy maps
 ``-sum_d t_d log p_d`` (N, B, H, W), zero on invalid pixels. The target is either mode
 coefficients (B, K, H, W) x 3, rendered row chunk by row chunk with
-:func:`midas_loss.mixture._render_rows`, or a dense (B, D, H, W) tensor held by the caller.
+:func:`midas_loss.kernels.render.render_rows`, or a dense (B, D, H, W) tensor held by the caller.
 
 Memory: forward and backward both work in chunks of rows, so the dense target is never kept.
 The context saves only the coefficients (3 x B*K*H*W), the valid mask (B*H*W) and the inputs
 themselves (the predictions, which the caller holds anyway); backward re-renders the target.
 
 Threads: on CPU the row chunks are spread over worker threads
-(:func:`midas_loss.mixture._for_chunks`); accelerators run them in order.
+(:func:`midas_loss.kernels.render.for_chunks`); accelerators run them in order.
 
 Numerics: everything is computed in ``cdtype`` (float32, or float64 for float64 input).
 Probabilities are clamped at ``torch.finfo(pred.dtype).tiny`` before the log, so exact zeros (and
@@ -26,9 +26,9 @@ import torch
 from torch import Tensor
 from torch.autograd.function import once_differentiable
 
-from ..mixture import _for_chunks, _render_rows, _rows_per_chunk, _Workspace
+from .render import Workspace, for_chunks, render_rows, render_rows_per_chunk
 
-__all__: list[str] = []  # private module
+__all__ = ["MixtureCE"]
 
 
 class _TargetRows:
@@ -51,7 +51,7 @@ class _TargetRows:
         if coeffs is not None:
             b_, d, h, w = like.shape
             k = coeffs[0].shape[1]
-            self.ws = _Workspace(b_, k, d, min(rows, max(h, 1)), w, cdtype, like.device)
+            self.ws = Workspace(b_, k, d, min(rows, max(h, 1)), w, cdtype, like.device)
 
     def __call__(self, r0: int, r1: int) -> Tensor:
         """The target rows; read-only for the caller (a view of ``dense`` or a reused buffer)."""
@@ -59,13 +59,13 @@ class _TargetRows:
             return self.dense[:, :, r0:r1].to(self.cdtype)
         scratch, out = self.ws.buffers(r1 - r0)
         mu_c, inv_b, log_c = (c[:, :, r0:r1] for c in self.coeffs)
-        return _render_rows(mu_c, inv_b, log_c, out, scratch, self.ws.grid)
+        return render_rows(mu_c, inv_b, log_c, out, scratch, self.ws.grid)
 
 
 def _chunk_rows(preds, coeffs, chunk_elements: int) -> int:
     b_, d, h, w = preds[0].shape
     k = coeffs[0].shape[1] if coeffs is not None else 1
-    return _rows_per_chunk(b_, k, d, w, h, chunk_elements)
+    return render_rows_per_chunk(b_, k, d, w, h, chunk_elements)
 
 
 def _log_prob(p: Tensor, from_logits: bool, cdtype: torch.dtype) -> Tensor:
@@ -118,7 +118,7 @@ class MixtureCE(torch.autograd.Function):
             return _TargetRows(coeffs, dense, first, rows, cdtype)
 
         with torch.no_grad():
-            _for_chunks(h, rows, first.device, make_target, work)
+            for_chunks(h, rows, first.device, make_target, work)
         ctx.from_logits = from_logits
         ctx.chunk_elements = chunk_elements
         ctx.cdtype = cdtype
@@ -184,5 +184,5 @@ class MixtureCE(torch.autograd.Function):
         def make_target() -> _TargetRows:
             return _TargetRows(coeffs, dense, first, rows, cdtype)
 
-        _for_chunks(h, rows, first.device, make_target, work)
+        for_chunks(h, rows, first.device, make_target, work)
         return (None, None, None, grad_dense, None, None, None, None, None, *grads)

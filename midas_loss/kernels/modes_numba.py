@@ -1,4 +1,4 @@
-"""Compiled CPU kernel of Algorithm 1 (private; used by :func:`midas_loss.find_modes`).
+"""Compiled CPU kernel of Algorithm 1 (internal API; used by :func:`midas_loss.find_modes`).
 
 The same parallel form as the torch code in :mod:`midas_loss.modes` (see its docstring for
 the proof that it equals the paper's loop), for blocks of :data:`BLOCK` pixels of a row:
@@ -25,10 +25,9 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .jit import njit, prange
-from .runtime import as_array, run, scalar
+from .runtime import as_array, njit, prange, run, scalar
 
-__all__: list[str] = []  # private module
+__all__ = ["count_modes_numba", "find_modes_numba"]
 
 
 @njit(inline="always")

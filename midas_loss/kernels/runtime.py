@@ -1,4 +1,4 @@
-"""Optional compiled CPU kernels: numba plumbing shared by the kernels (private).
+"""Optional compiled CPU kernels: the numba runtime and decorators (internal API).
 
 The vectorized torch code runs everywhere (CPU, CUDA, MPS) and is the reference
 implementation. On a CPU, per-pixel work such as Algorithm 1's peak walks is much cheaper as a
@@ -13,6 +13,12 @@ threads. Fork-safe threading layers are preferred (``tbb``, then ``workqueue``, 
 ``NUMBA_THREADING_LAYER`` / ``NUMBA_THREADING_LAYER_PRIORITY`` override), and calls are
 serialised by a lock, since the ``workqueue`` layer does not allow two parallel kernels at
 once.
+
+Importing this module does not import numba (``import midas_loss`` stays light): :func:`njit`
+and the module attribute ``prange`` (resolved on first access, so a kernel module's
+``from .runtime import njit, prange`` binds numba's own ``prange`` as the module-level name
+numba needs) import it when a kernel module is loaded, which happens only after
+:func:`use_numba` has chosen a kernel.
 """
 
 from __future__ import annotations
@@ -29,7 +35,19 @@ from torch import Tensor
 
 from ..core.checks import check_choice
 
-__all__: list[str] = []  # private module
+__all__ = [
+    "BACKENDS",
+    "HAVE_NUMBA",
+    "KERNEL_DTYPES",
+    "Backend",
+    "as_array",
+    "njit",
+    "numba_module",
+    "prange",  # noqa: F822 - resolved lazily by __getattr__
+    "run",
+    "scalar",
+    "use_numba",
+]
 
 Backend = Literal["auto", "torch", "numba"]
 BACKENDS: tuple[str, ...] = ("auto", "torch", "numba")
@@ -116,3 +134,24 @@ def run(kernel: Callable[..., Any], *args: Any) -> Any:
             return kernel(*args)
         finally:
             numba.set_num_threads(previous)
+
+
+def _required_numba() -> Any:
+    """numba, or ``ImportError`` (the kernel modules are imported only where it is usable)."""
+    numba = numba_module()
+    if numba is None:  # pragma: no cover - guarded by use_numba
+        raise ImportError('the compiled kernels need numba: pip install "midas-loss[fast]"')
+    return numba
+
+
+def njit(**options: Any) -> Callable[[Callable[..., Any]], Callable[..., Any]]:
+    """``numba.njit`` with ``cache=True`` (compiled once per installation and signature, then
+    loaded from disk) and ``nogil=True``; imports numba."""
+    return _required_numba().njit(cache=True, nogil=True, **options)
+
+
+def __getattr__(name: str) -> Any:
+    """``prange``: ``numba.prange`` (imports numba on first access)."""
+    if name == "prange":
+        return _required_numba().prange
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -1,16 +1,12 @@
-"""Small tensor primitives shared by the vectorized algorithms (private)."""
+"""Small tensor primitives shared by the vectorized algorithms (internal API): running
+max/min scans and packed (value, index) ordering keys."""
 
 from __future__ import annotations
 
 import torch
 from torch import Tensor
 
-__all__: list[str] = []
-
-
-def index_dtype(n: int) -> torch.dtype:
-    """The narrowest signed integer dtype that holds indices ``-1 .. n``."""
-    return torch.int16 if n < 2**15 - 1 else torch.int32
+__all__ = ["pack_order_key", "running_max", "running_min_reversed", "unpack_order_index"]
 
 
 def _log_scan(x: Tensor, dim: int, op, reverse: bool) -> Tensor:

@@ -1,3 +1,6 @@
 """Offline jobs: target generation (:mod:`.generate`) and cross-domain evaluation
-(:mod:`.evaluate`), and what they share.
+(:mod:`.evaluate`, results in :mod:`.report`), and what they share: ensemble and model specs
+(:mod:`.ensemble`) and running a model on a padded pair (:mod:`.inference`). Generation also
+uses :mod:`.samples` (reading the pairs), :mod:`.resume` (the existing cache), :mod:`.dist`
+(torchrun sharding) and :mod:`.summary` (its report).
 """

@@ -1,8 +1,12 @@
 """A toy stereo world for examples, tests and the CPU mini-pipeline.
 
-* :mod:`~midas_loss.toy.scenes`: procedural stereo pairs (slanted planes, occluding objects,
-  exact disparity and occlusion by ray casting), a ``Dataset`` over seeds and a writer of
-  PNG + PFM datasets with a file list.
+* procedural stereo pairs: :mod:`~midas_loss.toy.geometry` (the scene description: slanted
+  planes, occluding objects), :mod:`~midas_loss.toy.rendering` (exact disparity and occlusion
+  by ray casting), :mod:`~midas_loss.toy.sampling` (random scenes from a seed) and
+  :mod:`~midas_loss.toy.scenes` (a ``Dataset`` over seeds and a writer of PNG + PFM datasets
+  with a file list).
+* :mod:`~midas_loss.toy.pipeline`: the CPU mini-reproduction of MIDAS (settings in
+  :mod:`~midas_loss.toy.config`).
 * :mod:`~midas_loss.toy.textures`: texture crops of scikit-image's bundled images (optional
   extra ``demo``) and two procedural textures.
 * :mod:`~midas_loss.toy.net`: :class:`TinyStereoNet`, a ~150k-parameter cost-volume network
@@ -16,7 +20,7 @@ the Motorcycle pair is first needed.
 
 from .motorcycle import StereoPair, halve_stereo_pair, load_motorcycle
 from .net import TinyStereoNet
-from .scenes import (
+from .geometry import (
     Photometric,
     Plane,
     Scene,
@@ -25,12 +29,10 @@ from .scenes import (
     Surface,
     SurfaceTexture,
     ToyPair,
-    ToyStereoDataset,
-    make_pair,
-    render_scene,
-    sample_scene,
-    write_toy_dataset,
 )
+from .rendering import render_scene
+from .sampling import make_pair, sample_scene
+from .scenes import ToyStereoDataset, write_toy_dataset
 from .textures import (
     DEFAULT_TEXTURES,
     PROCEDURAL_TEXTURES,

@@ -12,12 +12,12 @@ Half resolution (:func:`halve_stereo_pair`), the documented resampling rule:
   odd last row or column is dropped first (741 -> 740 columns), so half-res pixel ``(i, j)``
   covers full-res pixels ``2i..2i+1``, ``2j..2j+1`` and sits at full-res position
   ``(2i + 0.5, 2j + 0.5)``;
-* disparity: the mean of the block's four disparities, halved, which is exact for a plane at
-  that position (``x'_r = (x_l - d - 0.5) / 2 = x'_l - d / 2``). A block is invalid (``+inf``)
-  if any of its four pixels is invalid or, when ``max_spread`` is given, if its four
-  disparities differ by more than ``max_spread`` full-res pixels (a depth edge, where the mean
-  would be a disparity that exists on neither side). With the default 1.0 this drops 1.2 % of
-  the fully valid blocks of Motorcycle; 85 % of all blocks stay valid.
+* disparity: the package's block rule, :func:`midas_loss.datasets.halving.halve_disparity`:
+  the mean of the block's four disparities, halved; a block is invalid (``+inf``) if any of
+  its four pixels is invalid (not finite or not ``> 0``) or, when ``max_spread`` is given, if
+  its four disparities differ by more than ``max_spread`` full-res pixels (a depth edge). With
+  the default 1.0 this drops 1.2 % of the fully valid blocks of Motorcycle; 85 % of all blocks
+  stay valid.
 """
 
 from __future__ import annotations
@@ -30,6 +30,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from ..core.checks import check_choice, check_floating, check_number, check_rank
+from ..datasets.halving import halve_disparity
 from .textures import _skimage_data
 
 __all__ = ["StereoPair", "halve_stereo_pair", "load_motorcycle"]
@@ -61,7 +62,8 @@ def halve_stereo_pair(
     Args:
         left: Left image.
         right: Right image.
-        disparity: Left disparity in full-resolution pixels; non-finite = invalid.
+        disparity: Left disparity in full-resolution pixels; invalid where not finite or not
+            ``> 0``.
         max_spread: Largest spread (max - min, in full-resolution pixels) of a 2x2 block's
             disparities that still gives a valid half-res pixel; ``None`` keeps every block
             whose four pixels are valid.
@@ -92,21 +94,8 @@ def halve_stereo_pair(
     acc = torch.promote_types(left.dtype, torch.float32)
     lt = F.avg_pool2d(left[None, :, : 2 * h2, : 2 * w2].to(acc), 2)[0].to(left.dtype)
     rt = F.avg_pool2d(right[None, :, : 2 * h2, : 2 * w2].to(acc), 2)[0].to(right.dtype)
-    dacc = torch.promote_types(disparity.dtype, torch.float32)
-    blocks = (
-        disparity[: 2 * h2, : 2 * w2]
-        .to(dacc)
-        .reshape(h2, 2, w2, 2)
-        .permute(0, 2, 1, 3)
-        .reshape(h2, w2, 4)
-    )
-    valid = torch.isfinite(blocks).all(dim=-1)
-    safe = torch.where(valid[..., None], blocks, torch.zeros_like(blocks))
-    if max_spread is not None:
-        spread = safe.amax(dim=-1) - safe.amin(dim=-1)
-        valid &= spread <= max_spread
-    half = torch.where(valid, safe.mean(dim=-1) / 2, torch.full_like(safe[..., 0], float("inf")))
-    return StereoPair(lt.contiguous(), rt.contiguous(), half.to(disparity.dtype).contiguous())
+    half = halve_disparity(disparity, max_spread=max_spread)
+    return StereoPair(lt.contiguous(), rt.contiguous(), half)
 
 
 def load_motorcycle(

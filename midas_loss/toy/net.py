@@ -15,8 +15,7 @@ Like the upstream networks, :meth:`TinyStereoNet.forward` returns the probabilit
 (B, D, H, W) in training and in evaluation mode; ``return_logits=True`` also returns the
 pre-softmax logits. Bin ``d`` of the volume is disparity ``d`` pixels at the input resolution.
 
-The default width has ~150k parameters; a training step at batch 8, 64x128, D = 48 takes a
-fraction of a second on one CPU core (see ``benchmarks/toy_table.py``).
+The default width has ~150k parameters (step times: ``benchmarks/toy_table.py``).
 """
 
 from __future__ import annotations

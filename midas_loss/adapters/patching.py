@@ -4,13 +4,13 @@ The patches are files under the repository's top-level ``adapters/<repo>/*.patch
 folder named by ``$MIDAS_ADAPTERS_DIR``). ``apply`` checks that PATH is a git checkout at the
 pinned commit (``--force`` accepts another one), that the patch is not applied yet, runs
 ``git apply --check`` and then ``git apply``; ``revert`` runs ``git apply --reverse`` after the
-same checks. Nothing is committed.
+same checks. Nothing is committed. The pinned commits and flags are those of
+:data:`~midas_loss.adapters.repositories.REPOSITORIES` (internal API).
 """
 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import glob
 import os
 import subprocess
@@ -18,41 +18,9 @@ import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
-__all__ = ["REPOS", "UpstreamRepo", "apply_patches", "main", "patch_files", "revert_patches", "status"]
+from .repositories import REPOSITORIES
 
-
-@dataclasses.dataclass(frozen=True)
-class UpstreamRepo:
-    """An upstream repository the adapters patch."""
-
-    name: str
-    github: str
-    commit: str
-    flags: tuple[str, ...]
-
-
-_COMMON_FLAGS = (
-    "--loss {smoothl1,midas,laplacian}  training loss (default smoothl1 = upstream, unchanged)",
-    "--midas-cache DIR                  cached targets of `midas-loss generate --root DATAPATH --out DIR`",
-    "--preset {paper,official}          valid-pixel rule of --loss midas (default paper)",
-    "--midas-logits                     use the captured logits (log_softmax) in the loss",
-    "--estimator {soft_argmin,dme}      disparity estimator at evaluation (default soft_argmin)",
-    "--cpu                              opt-in CPU compatibility (no .cuda())",
-)
-
-REPOS: dict[str, UpstreamRepo] = {
-    "psmnet": UpstreamRepo(
-        "psmnet", "JiaRenChang/PSMNet", "87ac9093afbf6545c093bd9d26c5ffd66e49a7b8",
-        _COMMON_FLAGS,
-    ),
-    "gwcnet": UpstreamRepo(
-        "gwcnet", "xy-guo/GwcNet", "0987074f48b098c6e975a58ca5aacf233b0fb0eb", _COMMON_FLAGS
-    ),
-    "pcwnet": UpstreamRepo(
-        "pcwnet", "gallenszl/PCWNet", "b404b4e3e5e850781ee78c7733881b3b06cffecc",
-        (*_COMMON_FLAGS, "--midas-no-finetune                drop the smooth-L1 term of disp_finetune (weight 1.3)"),
-    ),
-}
+__all__ = ["apply_patches", "main", "patch_dir", "patch_files", "revert_patches", "status"]
 
 
 def patch_dir() -> Path:
@@ -65,8 +33,8 @@ def patch_dir() -> Path:
 
 def patch_files(name: str) -> list[Path]:
     """The patch files of repository ``name`` in application order."""
-    if name not in REPOS:
-        raise ValueError(f"repo: expected one of {', '.join(map(repr, REPOS))}, got {name!r}")
+    if name not in REPOSITORIES:
+        raise ValueError(f"repo: expected one of {', '.join(map(repr, REPOSITORIES))}, got {name!r}")
     files = sorted(Path(p) for p in glob.glob(str(patch_dir() / name / "*.patch")))
     if not files:
         raise ValueError(f"repo: no patch files under {patch_dir() / name}")
@@ -87,14 +55,14 @@ def _check_checkout(name: str, path: str, force: bool) -> str:
         raise ValueError(f"path: {path!r} is not a git checkout ({top.stderr.strip()})")
     if os.path.realpath(top.stdout.strip()) != os.path.realpath(path):
         raise ValueError(
-            f"path: expected the top folder of the {REPOS[name].github} checkout, got {path!r} "
+            f"path: expected the top folder of the {REPOSITORIES[name].github} checkout, got {path!r} "
             f"inside {top.stdout.strip()!r}"
         )
     head = _git(path, "rev-parse", "HEAD").stdout.strip()
-    want = REPOS[name].commit
+    want = REPOSITORIES[name].commit
     if head != want and not force:
         raise ValueError(
-            f"path: expected {REPOS[name].github} at the pinned commit {want}, found {head or 'no commit'} "
+            f"path: expected {REPOSITORIES[name].github} at the pinned commit {want}, found {head or 'no commit'} "
             "(check out the pinned commit, or pass --force to try anyway)"
         )
     return head
@@ -137,9 +105,9 @@ def apply_patches(
     done = _git(path, "apply", "--whitespace=nowarn", *map(str, files))
     if done.returncode != 0:  # pragma: no cover - --check passed
         raise ValueError(f"git apply failed on {path}:\n{done.stderr.strip()}")
-    echo(f"applied {len(files)} patch file(s) to {path} ({REPOS[name].github} @ {head[:12]})")
+    echo(f"applied {len(files)} patch file(s) to {path} ({REPOSITORIES[name].github} @ {head[:12]})")
     echo("new flags of main.py:")
-    for f in REPOS[name].flags:
+    for f in REPOSITORIES[name].flags:
         echo("  " + f)
 
 
@@ -173,7 +141,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         ("status", "say whether the patches are applied"),
     ):
         p = sub.add_parser(cmd, help=text)
-        p.add_argument("repo", choices=sorted(REPOS))
+        p.add_argument("repo", choices=sorted(REPOSITORIES))
         p.add_argument("path", help="the upstream git checkout")
         if cmd != "status":
             p.add_argument("--force", action="store_true", help="accept a commit other than the pinned one")

@@ -1,0 +1,211 @@
+"""The upstream repositories the adapters support: one table of constants, one implementation.
+
+Each :class:`Repository` entry holds everything that differs between PSMNet, GwcNet and PCWNet
+(pinned commit, model module, regression, checkout variable, head layout, network classes,
+checkpoint key, padding multiple, CPU quirks, the flags the patch adds); its methods are the
+glue a patched training script and ``midas-loss generate --ensemble`` call. The modules
+:mod:`~midas_loss.adapters.psmnet`, :mod:`~midas_loss.adapters.gwcnet` and
+:mod:`~midas_loss.adapters.pcwnet` bind one entry each (the names the patches import).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import types
+from typing import Any, Literal
+
+from torch import nn
+
+from .capture import VolumeCapture, capture_volumes
+from .compat import Undo, no_cuda, warp_with
+from .heads import GWCNET_LAYOUT, PCWNET_LAYOUT, PSMNET_LAYOUT, HeadLayout
+from .member import MemberCompat, UpstreamMember
+from .training import TrainingAdapter
+from .upstream import import_upstream, load_state_dict, resolve_module, upstream_path
+
+__all__ = ["REPOSITORIES", "Repository"]
+
+_COMMON_FLAGS = (
+    "--loss {smoothl1,midas,laplacian}  training loss (default smoothl1 = upstream, unchanged)",
+    "--midas-cache DIR                  cached targets of `midas-loss generate --root DATAPATH --out DIR`",
+    "--preset {paper,official}          valid-pixel rule of --loss midas (default paper)",
+    "--midas-logits                     use the captured logits (log_softmax) in the loss",
+    "--estimator {soft_argmin,dme}      disparity estimator at evaluation (default soft_argmin)",
+    "--cpu                              opt-in CPU compatibility (no .cuda())",
+)
+
+
+@dataclasses.dataclass(frozen=True)
+class Repository:
+    """An upstream repository: its constants and its glue.
+
+    Attributes:
+        name: Short name (``"psmnet"``), the folder of its patches under ``adapters/``.
+        title: Display name (``"PSMNet"``).
+        github: ``owner/name`` on GitHub.
+        commit: The pinned commit the patches apply to.
+        flags: Help lines of the ``main.py`` flags the patch adds.
+        module: The model module whose namespace holds the regression.
+        regression: The regression's name in :attr:`module`.
+        kind: ``"class"`` (built inline, called on the volume) or ``"function"``.
+        env: Environment variable naming a checkout (default ``repo=`` of :meth:`member`).
+        layout: The supervised heads.
+        networks: ``member(model=...)`` names -> network class in :attr:`module`.
+        default_network: The default ``model=``.
+        checkpoint_key: Entry of the upstream checkpoint holding the weights.
+        multiple: Members pad their input to a multiple of this.
+        member_compat: When a member runs under :meth:`cpu_compat` (see
+            :data:`~midas_loss.adapters.member.MEMBER_COMPAT`).
+        rebinds_warp: :meth:`cpu_compat` also rebinds ``warp`` in :attr:`module` (PCWNet).
+    """
+
+    name: str
+    title: str
+    github: str
+    commit: str
+    flags: tuple[str, ...]
+    module: str
+    regression: str
+    kind: Literal["class", "function"]
+    env: str
+    layout: HeadLayout
+    networks: tuple[tuple[str, str], ...]
+    default_network: str
+    checkpoint_key: str = "model"
+    multiple: int = 16
+    member_compat: MemberCompat = "never"
+    rebinds_warp: bool = False
+
+    def exports(self) -> tuple[Any, ...]:
+        """What a per-repository module binds: ``(commit, layout, module, regression, capture,
+        cpu_compat, setup, member)`` (the names ``PINNED_COMMIT``, ``LAYOUT``, ``MODULE``,
+        ``REGRESSION``, ``capture``, ``cpu_compat``, ``setup``, ``member``)."""
+        return (
+            self.commit, self.layout, self.module, self.regression,
+            self.capture, self.cpu_compat, self.setup, self.member,
+        )
+
+    def resolve(self, module: types.ModuleType | None = None) -> types.ModuleType:
+        """``module``, or the imported :attr:`module` of the training script."""
+        return resolve_module(module, self.module, self.title)
+
+    def capture(
+        self,
+        model: nn.Module,
+        *,
+        module: types.ModuleType | None = None,
+        when: str = "grad",
+        logits: bool = False,
+    ) -> VolumeCapture:
+        """Record the volumes of ``model``'s forward in regression call order
+        (:func:`~midas_loss.adapters.heads.pair_volumes` with :attr:`layout` puts them in
+        returned order)."""
+        return capture_volumes(
+            model, self.resolve(module), self.regression, kind=self.kind,  # type: ignore[arg-type]
+            when=when, logits=logits,  # type: ignore[arg-type]
+        )
+
+    def cpu_compat(
+        self, *, module: types.ModuleType | None = None, align_corners: bool = False
+    ) -> Undo:
+        """Opt-in: run the upstream code on the CPU. ``.cuda()`` becomes a no-op process-wide;
+        PCWNet's ``warp`` in :attr:`module` is rebound to a device-agnostic
+        :func:`~midas_loss.adapters.compat.warp` with ``align_corners``. Returns the handle whose
+        ``undo()`` restores everything (``module`` and ``align_corners`` matter only to PCWNet).
+        """
+        undo = no_cuda()
+        if self.rebinds_warp:
+            undo.set(self.resolve(module), "warp", warp_with(align_corners))
+        return undo
+
+    def setup(
+        self, model: nn.Module, args: Any, *, module: types.ModuleType | None = None
+    ) -> TrainingAdapter:
+        """The :class:`~midas_loss.adapters.training.TrainingAdapter` of a patched ``main.py``
+        from its parsed ``args`` (``loss``, ``estimator``, ``preset``, ``midas_logits``; for a
+        layout with residual outputs, ``midas_no_finetune`` drops their smooth-L1 terms)."""
+        layout = self.layout
+        drop = bool(layout.residual) and bool(getattr(args, "midas_no_finetune", False))
+        return TrainingAdapter(
+            model, layout, self.resolve(module), self.regression, self.kind,
+            loss=args.loss, estimator=args.estimator, preset=getattr(args, "preset", "paper"),
+            from_logits=getattr(args, "midas_logits", False), residual=not drop,
+        )
+
+    def member(
+        self,
+        checkpoint: str | os.PathLike[str] | None,
+        *,
+        repo: str | os.PathLike[str] | None = None,
+        maxdisp: int = 192,
+        model: str | None = None,
+        align_corners: bool = True,
+    ) -> UpstreamMember:
+        """A pretrained network as an ensemble member for ``midas-loss generate``.
+
+        Args:
+            checkpoint: Upstream checkpoint (weights under :attr:`checkpoint_key`, loaded on
+                the CPU with ``module.`` prefixes stripped); None keeps the random
+                initialisation.
+            repo: The checkout (default: the environment variable :attr:`env`).
+            maxdisp: D of the checkpoint (192 for the released ones).
+            model: One of :attr:`networks` (None: :attr:`default_network`).
+            align_corners: PCWNet: ``grid_sample`` corner alignment inside ``warp`` (True
+                restores the pre-1.3 behaviour the released checkpoints were trained with).
+
+        Returns:
+            A module mapping ImageNet-normalised (left, right) to the final probability volume
+            (B, maxdisp, H, W).
+
+        Raises:
+            ValueError: Unknown ``model``, or no checkout.
+        """
+        names = dict(self.networks)
+        model = self.default_network if model is None else model
+        if model not in names:
+            raise ValueError(f"model: expected one of {', '.join(map(repr, names))}, got {model!r}")
+        module = import_upstream(upstream_path(repo, self.env))[self.module]
+        net = getattr(module, names[model])(maxdisp)
+        if checkpoint is not None:
+            net.load_state_dict(load_state_dict(checkpoint, self.checkpoint_key))
+        align = bool(align_corners)
+        return UpstreamMember(
+            net, module, self.regression, self.kind, multiple=self.multiple,
+            compat=lambda: self.cpu_compat(module=module, align_corners=align),
+            when=self.member_compat,
+        )
+
+
+REPOSITORIES: dict[str, Repository] = {
+    # The regression is a class built inline, imported into models/stackhourglass.py from
+    # models/submodule.py (its constructor calls .cuda(), so members run on the input's device).
+    # models/__init__.py re-exports the class PSMNet under the module's name, so the module is
+    # taken from sys.modules.
+    "psmnet": Repository(
+        "psmnet", "PSMNet", "JiaRenChang/PSMNet", "87ac9093afbf6545c093bd9d26c5ffd66e49a7b8",
+        _COMMON_FLAGS, module="models.stackhourglass", regression="disparityregression",
+        kind="class", env="MIDAS_PSMNET", layout=PSMNET_LAYOUT,
+        networks=(("psmnet", "PSMNet"),), default_network="psmnet",
+        checkpoint_key="state_dict", multiple=16, member_compat="cpu",
+    ),
+    # Device-agnostic model files; only main.py calls .cuda().
+    "gwcnet": Repository(
+        "gwcnet", "GwcNet", "xy-guo/GwcNet", "0987074f48b098c6e975a58ca5aacf233b0fb0eb",
+        _COMMON_FLAGS, module="models.gwcnet", regression="disparity_regression",
+        kind="function", env="MIDAS_GWCNET", layout=GWCNET_LAYOUT,
+        networks=(("gwcnet-g", "GwcNet_G"), ("gwcnet-gc", "GwcNet_GC")),
+        default_network="gwcnet-gc", multiple=16,
+    ),
+    # warp builds its grid with x.get_device() (-1 on the CPU): members always run with the
+    # device-agnostic warp.
+    "pcwnet": Repository(
+        "pcwnet", "PCWNet", "gallenszl/PCWNet", "b404b4e3e5e850781ee78c7733881b3b06cffecc",
+        (*_COMMON_FLAGS,
+         "--midas-no-finetune                drop the smooth-L1 term of disp_finetune (weight 1.3)"),
+        module="models.pwcnet", regression="disparity_regression", kind="function",
+        env="MIDAS_PCWNET",
+        layout=PCWNET_LAYOUT, networks=(("gwcnet-g", "PWCNet_G"), ("gwcnet-gc", "PWCNet_GC")),
+        default_network="gwcnet-gc", multiple=32, member_compat="always", rebinds_warp=True,
+    ),
+}

@@ -1,0 +1,61 @@
+"""The options that several ``midas-loss`` subcommands share, defined once.
+
+``--pad-to``, ``--precision``, ``--normalize``, ``--device`` and ``--limit`` (generate,
+evaluate), ``--dry-run`` (generate, demo) and ``--no-progress`` (all three) have the same
+type, choices and default everywhere; a subcommand may word the help for its own context.
+"""
+
+from __future__ import annotations
+
+import argparse
+from typing import Any, get_args
+
+from ..io.images import Normalize
+from ..offline.inference import PRECISIONS
+
+__all__ = ["SHARED_OPTIONS", "add_shared_options"]
+
+#: Option name (without ``--``) -> ``add_argument`` keywords, the default help included.
+SHARED_OPTIONS: dict[str, dict[str, Any]] = {
+    "pad-to": {
+        "type": int,
+        "default": 32,
+        "help": "pad inputs (top, right) to a multiple of this (default 32)",
+    },
+    "precision": {"choices": PRECISIONS, "default": "fp32"},
+    "normalize": {"choices": get_args(Normalize), "default": "imagenet"},
+    "device": {"default": None},
+    "limit": {"type": int, "default": None, "metavar": "N"},
+    "dry-run": {"action": "store_true"},
+    "no-progress": {"action": "store_true", "help": "no progress bar"},
+}
+
+
+def add_shared_options(
+    parser: argparse.ArgumentParser | argparse._ArgumentGroup,
+    *names: str,
+    **helps: str | None,
+) -> None:
+    """Add the shared options ``names`` (in that order) to ``parser`` or an argument group.
+
+    Args:
+        parser: The subcommand's parser or one of its argument groups.
+        names: Keys of :data:`SHARED_OPTIONS`, e.g. ``"pad-to"``.
+        helps: Help texts by option, dashes as underscores (``no_progress=None``: no help);
+            an option not named here keeps the help of :data:`SHARED_OPTIONS`, if any.
+
+    Raises:
+        ValueError: An unknown option name, or a help for an option not in ``names``.
+    """
+    for name in names:
+        if name not in SHARED_OPTIONS:
+            raise ValueError(f"names: expected one of {', '.join(SHARED_OPTIONS)}, got {name!r}")
+    extra = set(helps) - {n.replace("-", "_") for n in names}
+    if extra:
+        raise ValueError(f"helps: expected helps only for {names}, got {sorted(extra)}")
+    for name in names:
+        kw = dict(SHARED_OPTIONS[name])
+        key = name.replace("-", "_")
+        if key in helps:
+            kw["help"] = helps[key]
+        parser.add_argument(f"--{name}", **kw)

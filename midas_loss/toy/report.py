@@ -1,0 +1,161 @@
+"""The mini-pipeline's report: Markdown tables, disparity and error figures, JSON output."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .config import METHODS, THRESHOLDS
+
+__all__ = ["format_tables", "jsonable", "write_figures"]
+
+
+def _agg(values: list[float]) -> tuple[float, float]:
+    """Mean and half-range ((max - min) / 2) over seeds."""
+    a = np.asarray(values, dtype=np.float64)
+    return float(a.mean()), float((a.max() - a.min()) / 2) if len(a) > 1 else 0.0
+
+
+def format_tables(results: dict[str, Any]) -> str:
+    """Markdown tables of a :func:`~midas_loss.toy.pipeline.run_pipeline` result, one per evaluation resolution.
+
+    Args:
+        results: The result (or the ``results.json`` it wrote).
+
+    Returns:
+        The tables; cells are ``mean ± half-range over seeds`` (EPE in px, rates in %).
+    """
+    lines: list[str] = []
+    keys = ["epe"] + [f"bad_{t:g}" for t in THRESHOLDS]
+    heads = ["EPE", ">1px", ">2px", ">3px"]
+    groups: list[tuple[str, list[dict[str, Any]]]] = []
+    by_method: dict[str, list[dict[str, Any]]] = {}
+    for s in results["students"]:
+        by_method.setdefault(s["method"], []).append(s)
+    for m, runs in by_method.items():
+        groups.append((f"{METHODS[m]} (n={len(runs)})", runs))
+    for mem in results["members"]:
+        groups.append((f"member {mem['name']} (LaplacianCE)", [mem]))
+    for name, row in results["constants"].items():
+        groups.append((name, [{"scores": row}]))
+    for res, bins in results["resolutions"].items():
+        pair_shape = results["evaluation_sizes"][res]
+        lines.append(f"Motorcycle, {res} resolution ({pair_shape[0]}x{pair_shape[1]}, D = {bins}):")
+        lines.append("")
+        lines.append(
+            "| method | "
+            + " | ".join(f"{e} {h}" for e in ("soft-argmin", "DME") for h in heads)
+            + " |"
+        )
+        lines.append("|---|" + "---:|" * 8)
+        for label, runs in groups:
+            cells = []
+            for est in ("soft_argmin", "dme"):
+                for k in keys:
+                    mean, spread = _agg([r["scores"][res][est][k] for r in runs])
+                    cells.append(f"{mean:.2f}" + (f" ± {spread:.2f}" if len(runs) > 1 else ""))
+            lines.append(f"| {label} | " + " | ".join(cells) + " |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def write_figures(
+    results: dict[str, Any],
+    maps: dict[str, dict[str, np.ndarray]],
+    out: Path,
+    log: Callable[[str], None],
+) -> list[str]:
+    """Disparity and error maps of the members and the first seed's students on Motorcycle.
+
+    Args:
+        results: The pipeline's result (members, students, scores, resolutions).
+        maps: Run name -> ``"<resolution>/<estimator>"`` -> predicted disparity.
+        out: Output folder (figures go to ``out/figures``).
+        log: Where a note goes when matplotlib is missing.
+
+    Returns:
+        The paths of the PNG files written (none without matplotlib).
+    """
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        log("matplotlib is not installed: no figures (pip install 'midas-loss[plot]')")
+        return []
+    from .motorcycle import load_motorcycle
+
+    fig_dir = out / "figures"
+    fig_dir.mkdir(parents=True, exist_ok=True)
+    written = []
+    first_seed = results["config"]["seeds"][0]
+    rows = [(f"member {m['name']}", m["name"]) for m in results["members"]]
+    rows += [
+        (f"{METHODS[s['method']]} (seed {s['seed']})", s["name"])
+        for s in results["students"]
+        if s["seed"] == first_seed
+    ]
+    disp_cmap = plt.get_cmap("turbo").copy()
+    disp_cmap.set_bad("0.6")
+    err_cmap = plt.get_cmap("magma").copy()
+    err_cmap.set_bad("0.6")
+    for res in results["resolutions"]:
+        pair = load_motorcycle(res)  # type: ignore[arg-type]
+        gt = pair.disparity.numpy()
+        ok = np.isfinite(gt)
+        vmax = float(np.nanmax(np.where(ok, gt, np.nan)))
+        for est in ("dme", "soft_argmin"):
+            n = len(rows) + 1
+            aspect = gt.shape[1] / gt.shape[0]
+            fig, axes = plt.subplots(
+                n,
+                2,
+                figsize=(2 * 2.4 * aspect + 1.0, 2.4 * n + 0.4),
+                squeeze=False,
+                layout="constrained",
+            )
+            axes[0, 0].imshow(pair.left.permute(1, 2, 0).numpy())
+            axes[0, 0].set_title("left image", fontsize=9)
+            axes[0, 1].imshow(np.where(ok, gt, np.nan), cmap=disp_cmap, vmin=0, vmax=vmax)
+            axes[0, 1].set_title("ground truth (grey: none)", fontsize=9)
+            for r, (label, name) in enumerate(rows, start=1):
+                pred = maps[name][f"{res}/{est}"].astype(np.float32)
+                err = np.where(ok, np.abs(pred - np.where(ok, gt, 0)), np.nan)
+                score = results["scores_by_name"][name][res][est]
+                axes[r, 0].imshow(pred, cmap="turbo", vmin=0, vmax=vmax)
+                axes[r, 0].set_title(f"{label}", fontsize=8)
+                im = axes[r, 1].imshow(err, cmap=err_cmap, vmin=0, vmax=5)
+                axes[r, 1].set_title(
+                    f"|error| (0-5 px, grey: no ground truth): EPE {score['epe']:.2f}, "
+                    f">2px {score['bad_2']:.1f} %",
+                    fontsize=8,
+                )
+            for ax in axes.flat:
+                ax.set_xticks([])
+                ax.set_yticks([])
+            fig.colorbar(im, ax=axes[1:, 1].tolist(), shrink=0.4, label="|error| px", aspect=30)
+            fig.suptitle(
+                f"Motorcycle, {res} resolution, {'DME' if est == 'dme' else 'soft-argmin'}",
+                fontsize=10,
+            )
+            path = fig_dir / f"motorcycle_{res}_{est}.png"
+            fig.savefig(path, dpi=90)
+            plt.close(fig)
+            written.append(str(path))
+    return written
+
+
+def jsonable(x: Any) -> Any:
+    """``x`` with string keys, lists for tuples and ``None`` for non-finite floats (JSON)."""
+    if isinstance(x, dict):
+        return {str(k): jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [jsonable(v) for v in x]
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    return x

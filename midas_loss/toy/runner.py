@@ -1,0 +1,329 @@
+"""Where the mini-pipeline's work runs (internal API of the toy pipeline).
+
+* the worker side: :func:`init_worker` (per spawned process), :func:`write_shard` (render part
+  of the training set) and :func:`run_job` (train and evaluate one network), which report
+  progress to the driver through a queue;
+* :class:`Runner`: a pool of spawned one-thread processes (or this process, for
+  ``workers = 1``) that feeds a :class:`~midas_loss.core.progress.Progress` bar;
+* the time estimate: :func:`calibrate`, :func:`schedule`, :func:`estimate_seconds`;
+* the target stage: :func:`generate_targets` runs the real ``midas-loss generate`` command line
+  in a subprocess, :func:`num_slots` reads back the slots it wrote.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import multiprocessing as mp
+import os
+import queue as queue_mod
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from ..core.progress import Progress
+from .config import DemoConfig
+from .training import build_net, evaluate_checkpoint, train
+
+__all__ = [
+    "Runner",
+    "calibrate",
+    "estimate_seconds",
+    "generate_targets",
+    "init_worker",
+    "num_slots",
+    "report",
+    "run_job",
+    "schedule",
+    "write_shard",
+]
+
+_PACKAGE_PARENT = str(Path(__file__).resolve().parents[2])
+_REPORT: Callable[[str, int], None] | None = None
+
+
+def init_worker(q: Any, threads: int) -> None:
+    """Set up a worker: ``threads`` torch threads, progress messages ``(name, n)`` into ``q``."""
+    global _REPORT
+    torch.set_num_threads(threads)
+    _REPORT = lambda name, n: q.put((name, n))  # noqa: E731
+
+
+def report(name: str, n: int) -> None:
+    """Report ``n`` more steps of job ``name`` to the driver (no-op outside a worker)."""
+    if _REPORT is not None:
+        _REPORT(name, n)
+
+
+def write_shard(root: str, seeds: list[int], cfg: dict[str, Any], part: str) -> int:
+    """Render the toy pairs ``seeds`` (scene settings ``cfg``) under ``root`` with the file list
+    ``part``; returns the number of pairs."""
+    from .geometry import SceneConfig
+    from .scenes import write_toy_dataset
+
+    write_toy_dataset(root, seeds, SceneConfig(**cfg), list_name=part, occlusion=False)
+    return len(seeds)
+
+
+def run_job(job: dict[str, Any]) -> dict[str, Any]:
+    """Train the network of a job (:mod:`midas_loss.toy.training`) and evaluate it.
+
+    Returns:
+        ``name``, ``scores``, ``maps`` (see
+        :func:`~midas_loss.toy.training.evaluate_checkpoint`), ``train_seconds`` and
+        ``eval_seconds``.
+    """
+    t0 = time.perf_counter()
+    train(job, report)
+    t1 = time.perf_counter()
+    scores, maps = evaluate_checkpoint(job["checkpoint"], job["resolutions"])
+    return {
+        "name": job["name"],
+        "scores": scores,
+        "maps": maps,
+        "train_seconds": t1 - t0,
+        "eval_seconds": time.perf_counter() - t1,
+    }
+
+
+class Runner:
+    """Runs jobs in a pool of spawned processes (or in this one, for ``workers = 1``).
+
+    Args:
+        workers: Processes; 1 runs the jobs here, in order.
+        threads: Torch threads per worker.
+    """
+
+    def __init__(self, workers: int, threads: int) -> None:
+        self.workers = workers
+        self.pool: cf.ProcessPoolExecutor | None = None
+        self.queue: Any = None
+        if workers > 1:
+            ctx = mp.get_context("spawn")
+            self.queue = ctx.Queue()
+            self.pool = cf.ProcessPoolExecutor(
+                workers, mp_context=ctx, initializer=init_worker, initargs=(self.queue, threads)
+            )
+        else:
+            self.queue = queue_mod.Queue()
+            self._old_threads = torch.get_num_threads()
+            init_worker(self.queue, threads)
+
+    def map(
+        self,
+        fn: Callable[..., Any],
+        args: list[tuple[Any, ...]],
+        bar: Progress,
+        count: Callable[[Any], int] | None = None,
+    ) -> list[Any]:
+        """``[fn(*a) for a in args]``; messages on the queue and ``count(result)`` feed the bar."""
+        results: list[Any] = [None] * len(args)
+        if self.pool is None:
+            for i, a in enumerate(args):
+                results[i] = fn(*a)
+                self._drain(bar)
+                if count is not None:
+                    bar.update(count(results[i]))
+            return results
+        futures = {self.pool.submit(fn, *a): i for i, a in enumerate(args)}
+        pending = set(futures)
+        while pending:
+            done, pending = cf.wait(pending, timeout=0.5, return_when=cf.FIRST_COMPLETED)
+            self._drain(bar)
+            for f in done:
+                results[futures[f]] = f.result()
+                if count is not None:
+                    bar.update(count(results[futures[f]]))
+        self._drain(bar)
+        return results
+
+    def _drain(self, bar: Progress) -> None:
+        while True:
+            try:
+                _name, n = self.queue.get_nowait()
+            except queue_mod.Empty:
+                return
+            bar.update(n)
+
+    def close(self) -> None:
+        """Shut the pool down (or restore this process's reporting and threads)."""
+        if self.pool is not None:
+            self.pool.shutdown()
+        else:
+            global _REPORT
+            _REPORT = None
+            torch.set_num_threads(self._old_threads)
+
+
+def calibrate(cfg: DemoConfig) -> dict[str, float]:
+    """Seconds per training step (per architecture, one thread) and per generated image."""
+    old = torch.get_num_threads()
+    torch.set_num_threads(cfg.threads)
+    try:
+        g = torch.Generator().manual_seed(0)
+        b, h, w = cfg.batch_size, cfg.height, cfg.width
+        left, right = torch.rand(b, 3, h, w, generator=g), torch.rand(b, 3, h, w, generator=g)
+        disp = cfg.disp_range[0] + (cfg.disp_range[1] - cfg.disp_range[0]) * torch.rand(
+            b, h, w, generator=g
+        )
+        out: dict[str, float] = {}
+        from ..losses import laplacian_ce
+
+        for arch in sorted(set(cfg.member_archs) | {cfg.student_arch}):
+            net = build_net(arch, cfg.net_width, cfg.num_bins, seed=0)
+            opt = torch.optim.Adam(net.parameters())
+            times = []
+            for _ in range(3):
+                t0 = time.perf_counter()
+                _p, logits = net(left, right, return_logits=True)
+                laplacian_ce(logits, disp, from_logits=True).backward()
+                opt.step()
+                opt.zero_grad()
+                times.append(time.perf_counter() - t0)
+            out[f"step_{arch}"] = min(times[1:])
+            net.eval()
+            with torch.no_grad():
+                t0 = time.perf_counter()
+                net(left[:1], right[:1])
+                out[f"forward_{arch}"] = time.perf_counter() - t0
+        return out
+    finally:
+        torch.set_num_threads(old)
+
+
+def schedule(times: list[float], workers: int) -> float:
+    """Wall time of greedy list scheduling of the job times on ``workers`` slots."""
+    slots = [0.0] * max(1, min(workers, len(times) or 1))
+    for t in sorted(times, reverse=True):
+        slots[slots.index(min(slots))] += t
+    return max(slots)
+
+
+def estimate_seconds(cfg: DemoConfig, calib: dict[str, float]) -> dict[str, float]:
+    """Estimated wall seconds per stage from :func:`calibrate`'s measurements.
+
+    A cost model: the measured step and forward times, scaled by fixed per-stage constants
+    (seconds per rendered pair and per generated image, evaluation as a multiple of a forward
+    pass, throughput lost per extra busy core) and scheduled greedily on ``cfg.workers``.
+
+    Args:
+        cfg: The settings.
+        calib: :func:`calibrate`'s result.
+
+    Returns:
+        Seconds per stage (``startup``, ``data``, ``ensemble``, ``targets``, ``students``) and
+        their ``total``.
+    """
+    par = 1.0 if cfg.workers == 1 else 1.0 / 0.9
+    px = cfg.height * cfg.width / (64 * 128)
+    data = (
+        schedule([0.05 * px * cfg.train_pairs / max(1, cfg.workers)] * cfg.workers, cfg.workers)
+        * par
+    )
+    eval_one = 60 * calib[f"forward_{cfg.student_arch}"] / px * (5 if cfg.full_resolution else 1)
+    members = [
+        cfg.member_steps * calib[f"step_{a}"] + eval_one
+        for a in cfg.member_archs
+        for _ in cfg.member_seeds
+    ]
+    fwd = sum(calib[f"forward_{a}"] for a in cfg.member_archs) * len(cfg.member_seeds)
+    n_gen = sum(m in ("midas", "midas_no_filter") for m in cfg.methods)
+    gen = n_gen * (cfg.train_pairs * (fwd + 0.1 * px) / cfg.workers * par + 8.0)
+    students = [
+        cfg.steps * calib[f"step_{cfg.student_arch}"] * 1.05 + eval_one
+        for _ in cfg.methods
+        for _ in cfg.seeds
+    ]
+    est = {
+        "startup": 5.0 if cfg.workers > 1 else 0.0,
+        "data": data,
+        "ensemble": schedule(members, cfg.workers) * par,
+        "targets": gen,
+        "students": schedule(students, cfg.workers) * par,
+    }
+    est["total"] = sum(est.values())
+    return est
+
+
+def generate_targets(
+    cfg: DemoConfig,
+    out: Path,
+    filelist: Path,
+    cache: Path,
+    spec: str,
+    extra: list[str],
+    log: Callable[[str], None],
+) -> float:
+    """Build targets with the real command line (``midas-loss generate``) in a subprocess.
+
+    Args:
+        cfg: The settings (workers, threads, progress).
+        out: Working folder of the subprocess.
+        filelist: The training file list (its folder is the data root).
+        cache: Output folder of the targets.
+        spec: The ``--ensemble`` specification.
+        extra: Further arguments (``["--min-pts", "1"]`` for the unfiltered targets).
+        log: Where the command and its output go.
+
+    Returns:
+        The seconds it took.
+
+    Raises:
+        RuntimeError: The command failed.
+    """
+    cmd = [sys.executable]
+    if cfg.workers > 1:
+        cmd += ["-m", "torch.distributed.run", "--standalone", "--nproc_per_node", str(cfg.workers)]
+    cmd += [
+        "-m",
+        "midas_loss",
+        "generate",
+        "--list",
+        str(filelist),
+        "--root",
+        str(filelist.parent),
+        "--out",
+        str(cache),
+        "--ensemble",
+        spec,
+        "--normalize",
+        "unit",
+        "--workers",
+        "0",
+        "--device",
+        "cpu",
+        "--overwrite",
+        *extra,
+    ]
+    if not cfg.progress:
+        cmd.append("--no-progress")
+    env = dict(os.environ)
+    env["PYTHONPATH"] = _PACKAGE_PARENT + os.pathsep + env.get("PYTHONPATH", "")
+    env["OMP_NUM_THREADS"] = str(cfg.threads)
+    env["CUDA_VISIBLE_DEVICES"] = ""
+    log("$ " + " ".join(c if " " not in c else repr(c) for c in cmd[1:]))
+    t0 = time.perf_counter()
+    proc = subprocess.run(
+        cmd, env=env, cwd=str(out), stdout=subprocess.PIPE, stderr=None, text=True
+    )
+    if proc.stdout:
+        log(proc.stdout.rstrip())
+    if proc.returncode != 0:
+        raise RuntimeError(
+            f"midas-loss generate failed with exit status {proc.returncode}: {' '.join(cmd)}"
+        )
+    return time.perf_counter() - t0
+
+
+def num_slots(cache: Path) -> int:
+    """The largest number of slots among the target files under ``cache``."""
+    from ..io import read_target_shape
+
+    shapes = [read_target_shape(p)[0] for p in sorted(cache.rglob("*.npz"))]
+    if not shapes:
+        raise RuntimeError(f"{cache}: no target files were generated")
+    return max(shapes)
