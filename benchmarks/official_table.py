@@ -3,7 +3,11 @@
 Inputs are ``benchmarks/_volumes.py`` noisy volumes (1, 192, H, W) (and a 9-member ensemble for
 the clustering). ``paper_*`` rows are the paper preset (``find_modes`` uncapped and with
 ``max_modes=8``, ``cluster_modes`` of their modes), ``ours_*`` the official preset; both are
-compared with the release's ``mode_split`` / ``mode_clustering``. Each measurement runs in a fresh child process; columns:
+compared with the release's ``mode_split`` / ``mode_clustering``; ``*_target`` rows are the whole
+official target of the 9 members (``ours_target``: the vectorized code, ``fused_target``: the
+compiled fused kernel, ``official_target(backend="numba")``, when numba is installed;
+``release_target``: the release's ``mode_split`` of every member, then ``mode_clustering`` with
+the label point appended three times). Each measurement runs in a fresh child process; columns:
 
 * ``ms``: best wall-clock time of ``--repeat`` calls (``cpu ms``: process CPU time of that
   call, less sensitive to other load on a shared machine);
@@ -33,6 +37,8 @@ from pathlib import Path
 
 import torch
 
+from midas_loss.kernels.runtime import HAVE_NUMBA
+
 sys.path.insert(0, os.path.dirname(__file__))
 
 
@@ -53,7 +59,11 @@ def child(kind: str, h: int, w: int, repeat: int, release: str | None) -> dict:
     from _volumes import ensemble, noisy_volume
 
     from midas_loss import cluster_modes, find_modes
-    from midas_loss.official import official_cluster_modes, official_find_modes
+    from midas_loss.official import (
+        official_cluster_modes,
+        official_find_modes,
+        official_target,
+    )
 
     rel = release_functions(release)
     if kind in ("sum", "ours_split", "release_split", "paper_split", "paper_split8"):
@@ -67,7 +77,15 @@ def child(kind: str, h: int, w: int, repeat: int, release: str | None) -> dict:
         }[kind]
     else:
         members, disp = ensemble(9, 1, 192, h, w)
-        if kind in ("paper_cluster", "paper_cluster8"):
+        if kind in ("ours_target", "fused_target"):
+            backend = "torch" if kind == "ours_target" else "numba"
+            fn = lambda: official_target(members, disp, backend=backend, check_values=False)  # noqa: E731
+        elif kind == "release_target":
+            def fn() -> None:
+                pts = torch.cat([rel["mode_split"](m.clone()) for m in members])
+                gt = torch.stack((torch.ones_like(disp), disp, torch.ones_like(disp) * 0.8), 1)
+                rel["mode_clustering"](torch.cat((pts, gt.repeat(3, 1, 1, 1))), radius=3, minpts=2)
+        elif kind in ("paper_cluster", "paper_cluster8"):
             cap = 8 if kind == "paper_cluster8" else None
             modes = torch.cat([find_modes(m, max_modes=cap, check_values=False) for m in members], 1)
             fn = lambda: cluster_modes(modes, disp, 192)  # noqa: E731
@@ -107,8 +125,9 @@ def main() -> None:
         print(json.dumps(child(kind, h, w, args.repeat, args.release)))
         return
     kinds = ["sum", "paper_split", "paper_split8", "ours_split", "paper_cluster", "paper_cluster8", "ours_cluster"]
+    kinds += ["ours_target"] + (["fused_target"] if HAVE_NUMBA else [])
     if release_functions(args.release) is not None:
-        kinds += ["release_split", "release_cluster"]
+        kinds += ["release_split", "release_cluster", "release_target"]
     print(
         f"threads={args.threads}, repeat={args.repeat}, D=192, noisy volumes, 9 members for clustering"
     )

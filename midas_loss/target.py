@@ -16,13 +16,12 @@ from .core.checks import (
     check_number,
     check_optional_int,
 )
-from .kernels.runtime import BACKENDS, Backend
+from .kernels.runtime import BACKENDS, Backend, use_numba
 from .modes import find_modes
 from .official import (
     RELEASE_LABEL_REPEATS,
     RELEASE_ROUNDS,
-    official_cluster_modes,
-    official_find_modes,
+    official_target,
 )
 from .presets import PRESETS, Preset
 
@@ -44,7 +43,7 @@ _PRESET_ARGS: dict[str, tuple[str, ...]] = {
     "paper": (*_COMMON, "sigma", "max_modes", "max_clusters", "drop_noise"),
     "official": (*_COMMON, "split_rounds", "cluster_rounds", "label_repeats"),
 }
-#: Defaults of the arguments that only one preset uses (``backend``: the paper preset's only).
+#: Defaults of the arguments that only one preset uses.
 _ONLY_DEFAULTS: dict[str, Any] = {
     "sigma": 1e-3,
     "max_modes": DEFAULT_MAX_MODES,
@@ -60,8 +59,6 @@ def _check_preset_args(preset: str, backend: str, args: dict[str, Any]) -> None:
     """Raise if an argument that ``preset`` does not use differs from its default."""
     used = _PRESET_ARGS[preset]
     bad = [f"{k}={v!r}" for k, v in args.items() if k not in used and v != _ONLY_DEFAULTS[k]]
-    if preset == "official" and backend != "auto":
-        bad.append(f"backend={backend!r}")
     if bad:
         other = "official" if preset == "paper" else "paper"
         raise ValueError(
@@ -99,8 +96,7 @@ def midas_target(
     ``preset="official"``: the rules of the authors' release (five extraction rounds per member
     on a precomputed edge map, greedy chain clustering with the label point counted three
     times, five output slots, label cluster mu not reset). ``sigma``, ``max_modes``,
-    ``max_clusters``, ``drop_noise`` and ``backend`` do not apply to it (a non-default value
-    raises), nor do ``split_rounds``, ``cluster_rounds`` and ``label_repeats`` to the paper
+    ``max_clusters`` and ``drop_noise`` do not apply to it (a non-default value raises), nor do ``split_rounds``, ``cluster_rounds`` and ``label_repeats`` to the paper
     preset. The release's training-time correction of slot 0 is
     :func:`~midas_loss.official_label_correction`, applied by the loss.
 
@@ -121,8 +117,12 @@ def midas_target(
         check_values: Validate that the volumes are finite and non-negative (one sync).
         backend: ``"auto"`` (compiled CPU kernels for float32/float64 CPU tensors when numba is
             installed, else the vectorized torch code), ``"torch"`` or ``"numba"``, for
-            :func:`~midas_loss.find_modes` and :func:`~midas_loss.cluster_modes`. The paper
-            preset only; results do not depend on it beyond float64 rounding.
+            :func:`~midas_loss.find_modes` and :func:`~midas_loss.cluster_modes`; where both
+            would run compiled (members of one dtype), one fused kernel does both per block of
+            pixels, with the same result bit for bit and no tensor of every member's modes
+            (:mod:`midas_loss.kernels.target_numba`); with ``preset="official"`` a fused
+            kernel of the release's rules (:mod:`midas_loss.kernels.official_numba`), equal to
+            the vectorized official code. Results do not depend on it beyond float64 rounding.
         split_rounds: Official preset: extraction rounds (slots) per member (5, the release's).
         cluster_rounds: Official preset: clustering rounds, the output slots (5).
         label_repeats: Official preset: how many times the label point counts (3).
@@ -148,20 +148,41 @@ def midas_target(
     if disp.device != members[0].device:
         raise ValueError(f"disp: expected device {members[0].device} (that of the volumes), got {disp.device}")
     if preset == "official":
-        modes = [
-            official_find_modes(m, eps=eps, rounds=split_rounds, check_values=False) for m in members
-        ]
-        return official_cluster_modes(
-            torch.cat(modes, 1),
+        return official_target(
+            members,
             disp,
+            eps=eps,
             radius=radius,
             min_pts=min_pts,
             label_weight=label_weight,
             label_scale=label_scale,
+            split_rounds=split_rounds,
+            cluster_rounds=cluster_rounds,
             label_repeats=label_repeats,
-            rounds=cluster_rounds,
+            backend=backend,
             check_values=False,
         )
+    if len({m.dtype for m in members}) == 1:
+        # One dtype (else the unfused path promotes the members' modes): the fused kernel when
+        # both steps would run compiled, after the checks find_modes and cluster_modes make, in
+        # their order.
+        check_number("eps", eps, minimum=0.0)
+        check_number("sigma", sigma, minimum=0.0)
+        max_modes = check_optional_int("max_modes", max_modes, minimum=1)
+        if use_numba(backend, *members):
+            check_number("radius", radius, minimum=0.0)
+            check_number("min_pts", min_pts, minimum=1, integer=True)
+            check_number("label_weight", label_weight, minimum=0.0, strict_min=True)
+            check_number("label_scale", label_scale, minimum=0.0, strict_min=True)
+            max_clusters = check_optional_int("max_clusters", max_clusters, minimum=1)
+            if use_numba(backend, disp):
+                from .kernels.target_numba import target_numba
+
+                return target_numba(
+                    members, disp, eps=eps, sigma=sigma, radius=radius, min_pts=int(min_pts),
+                    label_weight=label_weight, label_scale=label_scale, max_modes=max_modes,
+                    max_clusters=max_clusters, drop_noise=drop_noise,
+                )
     modes = [
         find_modes(m, eps=eps, sigma=sigma, max_modes=max_modes, check_values=False, backend=backend)
         for m in members

@@ -1,4 +1,6 @@
-"""``python -m midas_loss.adapters apply|revert|status`` on temporary git repositories."""
+"""``python -m midas_loss.adapters apply|revert|status`` on temporary git repositories: the round trip,
+local changes, partial and conflicting applies, where the patches are found, and the shipped patches
+applied to their pre-images."""
 
 from __future__ import annotations
 
@@ -17,8 +19,10 @@ from midas_loss.adapters.patching import (
     revert_patches,
 )
 
-ORIGINAL = b"import torch\r\n\r\ndef loss(x):\r\n    return x.sum()\r\n"
-PATCHED = b"import torch\r\n\r\ndef loss(x, midas=None):\r\n    return x.sum()\r\n"
+TAIL = b"\r\n# one\r\n# two\r\n# three\r\n# four\r\nTAIL = 0\r\n"  # far enough from the hunk to edit
+ORIGINAL = b"import torch\r\n\r\ndef loss(x):\r\n    return x.sum()\r\n" + TAIL
+PATCHED = b"import torch\r\n\r\ndef loss(x, midas=None):\r\n    return x.sum()\r\n" + TAIL
+EDITED = TAIL.replace(b"TAIL = 0", b"TAIL = 1")
 
 
 def _git(repo: Path, *args: str) -> str:
@@ -140,3 +144,167 @@ def test_module_runs_as_a_script(tmp_path: Path) -> None:
         capture_output=True, text=True, env=env,
     )
     assert r.returncode == 2 and "is not a folder" in r.stderr
+
+
+# --------------------------------------------------------------------------- local changes
+
+
+def _edit(path: Path, old: bytes, new: bytes) -> None:
+    data = path.read_bytes()
+    assert old in data
+    path.write_bytes(data.replace(old, new))
+
+
+def test_apply_refuses_local_changes_and_force_patches_on_top(
+    fake: tuple[Path, str], capsys: pytest.CaptureFixture[str]
+) -> None:
+    repo, _ = fake
+    _edit(repo / "main.py", TAIL, EDITED)
+    st = patching.patch_state("pcwnet", str(repo))
+    assert (st.state, st.upstream, st.local_changes) == ("not applied", ("lf.py", "main.py"), ("main.py",))
+    assert main(["status", "pcwnet", str(repo)]) == 0
+    assert capsys.readouterr().out.splitlines() == [
+        "not applied", "local changes beyond the pinned commit: main.py"
+    ]
+    assert main(["apply", "pcwnet", str(repo)]) == 2
+    err = capsys.readouterr().err
+    assert "local changes in files the pcwnet patches edit: main.py" in err and "--force" in err
+    assert (repo / "lf.py").read_bytes() == b"a = 1\n"  # nothing written
+    assert main(["apply", "pcwnet", str(repo), "--force"]) == 0
+    assert "kept the local changes in main.py" in capsys.readouterr().out
+    assert (repo / "main.py").read_bytes() == PATCHED.replace(TAIL, EDITED)
+    st = patching.patch_state("pcwnet", str(repo))
+    assert (st.state, st.applied, st.local_changes) == ("applied", ("lf.py", "main.py"), ("main.py",))
+    assert st.lines() == ["applied", "local changes beyond the patch: main.py"]
+    revert_patches("pcwnet", str(repo), echo=print)
+    assert "kept the local changes in main.py" in capsys.readouterr().out
+    assert (repo / "main.py").read_bytes() == ORIGINAL.replace(TAIL, EDITED)
+    assert (repo / "lf.py").read_bytes() == b"a = 1\n"
+
+
+def test_status_lists_local_changes_after_apply_and_ignores_timestamps(fake: tuple[Path, str]) -> None:
+    import os
+
+    repo, _ = fake
+    apply_patches("pcwnet", str(repo), echo=lambda s: None)
+    os.utime(repo / "main.py", (1, 1))  # same content, new timestamps: no local change
+    assert patching.patch_state("pcwnet", str(repo)).lines() == ["applied"]
+    (repo / "lf.py").write_bytes(b"a = 2\n")  # rewritten with the patched content
+    assert patching.patch_state("pcwnet", str(repo)).local_changes == ()
+    _edit(repo / "main.py", TAIL, EDITED)
+    assert patching.patch_state("pcwnet", str(repo)).local_changes == ("main.py",)
+    _git(repo, "add", "main.py")  # staged changes count as well
+    assert patching.patch_state("pcwnet", str(repo)).local_changes == ("main.py",)
+
+
+def test_revert_restores_a_partial_apply(fake: tuple[Path, str], capsys: pytest.CaptureFixture[str]) -> None:
+    repo, _ = fake
+    (patch,) = patch_files("pcwnet")
+    _git(repo, "apply", "--include=lf.py", str(patch))  # as if the apply stopped after one file
+    st = patching.patch_state("pcwnet", str(repo))
+    assert (st.state, st.applied, st.upstream) == ("partially applied", ("lf.py",), ("main.py",))
+    assert main(["status", "pcwnet", str(repo)]) == 0
+    assert capsys.readouterr().out.splitlines() == ["partially applied", "applied to: lf.py", "not applied to: main.py"]
+    with pytest.raises(ValueError, match="partially applied .* run `python -m midas_loss.adapters revert"):
+        apply_patches("pcwnet", str(repo), echo=lambda s: None)
+    assert main(["revert", "pcwnet", str(repo)]) == 0
+    assert "reverted the pcwnet patches in lf.py" in capsys.readouterr().out
+    assert (repo / "main.py").read_bytes() == ORIGINAL and (repo / "lf.py").read_bytes() == b"a = 1\n"
+    assert patching.status("pcwnet", str(repo)) == "not applied"
+
+
+def test_revert_names_the_files_to_restore_by_hand(
+    fake: tuple[Path, str], capsys: pytest.CaptureFixture[str]
+) -> None:
+    repo, _ = fake
+    apply_patches("pcwnet", str(repo), echo=lambda s: None)
+    _edit(repo / "main.py", b"midas=None", b"other=None")  # an edit inside the patched hunk
+    st = patching.patch_state("pcwnet", str(repo))
+    assert (st.state, st.applied, st.conflicts) == ("conflicts", ("lf.py",), ("main.py",))
+    assert "conflicting local changes (neither upstream nor patched): main.py" in st.lines()
+    assert main(["revert", "pcwnet", str(repo)]) == 2
+    captured = capsys.readouterr()
+    assert "reverted the pcwnet patches in lf.py" in captured.out
+    hint = f"git -C {repo} checkout HEAD -- main.py"
+    assert "main.py in" in captured.err and hint in captured.err
+    assert (repo / "lf.py").read_bytes() == b"a = 1\n"
+    assert b"other=None" in (repo / "main.py").read_bytes()  # the user's file is left alone
+    with pytest.raises(ValueError, match="git apply --check failed.*local changes in main.py conflict"):
+        apply_patches("pcwnet", str(repo), force=True, echo=lambda s: None)
+    subprocess.run(hint.split(), check=True)  # the command the message gives
+    assert patching.status("pcwnet", str(repo)) == "not applied"
+    assert (repo / "main.py").read_bytes() == ORIGINAL
+
+
+def test_patch_dir_sources(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.delenv("MIDAS_ADAPTERS_DIR", raising=False)
+    packaged = Path(patching.__file__).resolve().parent / "patches"
+    checkout = Path(patching.__file__).resolve().parents[2] / "adapters"
+    assert patching.patch_dir() == (packaged if packaged.is_dir() else checkout)
+    monkeypatch.setenv("MIDAS_ADAPTERS_DIR", str(tmp_path))
+    assert patching.patch_dir() == tmp_path
+    with pytest.raises(ValueError, match="repo: no patch files under"):
+        patch_files("psmnet")
+    monkeypatch.setenv("MIDAS_ADAPTERS_DIR", str(tmp_path / "missing"))
+    with pytest.raises(ValueError, match="MIDAS_ADAPTERS_DIR: expected a folder"):
+        patch_files("psmnet")
+
+
+# --------------------------------------------------------------------------- the shipped patches
+
+
+def preimages(patch: bytes) -> dict[str, bytes]:
+    """Files the unified diff ``patch`` applies to: each hunk's old lines at its old line number,
+    filler lines between (enough for ``git apply``, which anchors hunks without context at the
+    start or the end of the file)."""
+    files: dict[str, list[bytes]] = {}
+    lines: list[bytes] = []
+    old = new = 0
+    last = b""
+    for raw in patch.split(b"\n")[:-1]:
+        if old or new:  # inside a hunk
+            kind, text = raw[:1], raw[1:] + b"\n"
+            if kind == b"\\":  # "\ No newline at end of file" for the line before
+                if last in (b" ", b"-"):
+                    lines[-1] = lines[-1][:-1]
+                continue
+            if kind in (b" ", b"-"):
+                lines.append(text)
+                old -= 1
+            new -= kind in (b" ", b"+")
+            last = kind
+        elif raw.startswith(b"diff --git "):
+            lines = files.setdefault(raw.split(b" a/", 1)[1].split(b" b/", 1)[0].decode(), [])
+        elif raw.startswith(b"@@ "):
+            o, n = raw.split(b" ")[1:3]
+            start, _, count = o[1:].partition(b",")
+            old, new = int(count or 1), int(n[1:].partition(b",")[2] or 1)
+            lines += [b"# filler\n"] * (int(start) - 1 - len(lines))
+    return {k: b"".join(v) for k, v in files.items()}
+
+
+def upstream_fake(root: Path, patch: Path) -> Path:
+    """A git repository at ``root`` holding the pre-images of ``patch`` (committed)."""
+    root.mkdir(parents=True)
+    _git(root, "init", "-q")
+    for rel, data in preimages(patch.read_bytes()).items():
+        (root / rel).parent.mkdir(parents=True, exist_ok=True)
+        (root / rel).write_bytes(data)
+    _git(root, "add", ".")
+    _git(root, "commit", "-q", "-m", "upstream")
+    return root
+
+
+@pytest.mark.parametrize("name", sorted(REPOSITORIES))
+def test_shipped_patches_apply_and_revert(name: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.delenv("MIDAS_ADAPTERS_DIR", raising=False)
+    (patch,) = patch_files(name)
+    repo = upstream_fake(tmp_path / name, patch)
+    before = {p: p.read_bytes() for p in repo.rglob("*.py")}
+    with pytest.raises(ValueError, match="pinned commit"):
+        apply_patches(name, str(repo), echo=lambda s: None)
+    apply_patches(name, str(repo), force=True, echo=lambda s: None)
+    assert patching.status(name, str(repo)) == "applied"
+    assert all(p.read_bytes() != data for p, data in before.items())
+    revert_patches(name, str(repo), force=True, echo=lambda s: None)
+    assert {p: p.read_bytes() for p in repo.rglob("*.py")} == before

@@ -132,6 +132,8 @@ CLI_OPTIONS = {
         "--preset": None,
         "--radius": None,
         "--root": "",
+        "--target-device": "auto",
+        "--target-workers": None,
         "--sigma": None,
         "--verify": "full",
         "--workers": 2,

@@ -16,10 +16,6 @@ import torch.nn.functional as F
 pytest.importorskip("PIL")
 from PIL import Image
 
-from midas_loss.offline.ensemble import load_ensemble
-from midas_loss.offline.generate import generate_targets
-from midas_loss.offline.inference import pad_to_multiple
-from midas_loss.offline.summary import GenerationSummary
 from midas_loss.io import (
     CacheFileError,
     image_to_tensor,
@@ -29,6 +25,10 @@ from midas_loss.io import (
     read_metadata,
     write_pfm,
 )
+from midas_loss.offline.ensemble import load_ensemble
+from midas_loss.offline.generate import generate_targets
+from midas_loss.offline.inference import pad_to_multiple
+from midas_loss.offline.summary import GenerationSummary
 from midas_loss.target import MidasTarget
 
 REPO = Path(__file__).resolve().parents[1]

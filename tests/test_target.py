@@ -172,7 +172,6 @@ def test_official_hparams_hold_only_its_knobs() -> None:
         ({"max_clusters": 4}, "max_clusters=4"),
         ({"sigma": 0.01}, "sigma=0.01"),
         ({"drop_noise": False}, "drop_noise=False"),
-        ({"backend": "torch"}, "backend='torch'"),
         ({"max_modes": 8, "sigma": 0.01}, "sigma=0.01, max_modes=8"),
     ],
 )
@@ -182,6 +181,14 @@ def test_official_rejects_paper_arguments(kwargs, named) -> None:
         MidasTarget(preset="official", **kwargs)
     with pytest.raises(ValueError, match=msg):
         midas_target([torch.rand(1, 8, 2, 2)], torch.ones(1, 2, 2), preset="official", **kwargs)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_official_backends_agree(backend: str) -> None:
+    members, disp = ensemble(3, 2, 24, 3, 5), torch.rand(2, 3, 5, dtype=torch.float64) * 23
+    ref = midas_target(members, disp, preset="official", backend="torch")
+    out = MidasTarget(preset="official", backend=backend)(members, disp)
+    assert torch.equal(out, ref)
 
 
 @pytest.mark.parametrize("kwargs", [{"split_rounds": 4}, {"cluster_rounds": 6}, {"label_repeats": 2}])

@@ -12,8 +12,9 @@
 * :mod:`~midas_loss.adapters.data` (cached targets in the upstream loaders),
   :mod:`~midas_loss.adapters.training`, :mod:`~midas_loss.adapters.member`,
   :mod:`~midas_loss.adapters.upstream`, :mod:`~midas_loss.adapters.compat`: the pieces.
-* ``python -m midas_loss.adapters apply|revert {psmnet,gwcnet,pcwnet} PATH``: the patches under
-  the repository's top-level ``adapters/`` folder (see ``adapters/README.md``).
+* ``python -m midas_loss.adapters apply|revert {psmnet,gwcnet,pcwnet} PATH``: the patches
+  shipped as ``midas_loss/adapters/patches`` (from the source tree's top-level ``adapters/``
+  folder; see ``adapters/README.md``).
 
 The library never imports this package.
 """

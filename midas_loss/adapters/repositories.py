@@ -22,7 +22,7 @@ from .compat import Undo, no_cuda, warp_with
 from .heads import GWCNET_LAYOUT, PCWNET_LAYOUT, PSMNET_LAYOUT, HeadLayout
 from .member import MemberCompat, UpstreamMember
 from .training import TrainingAdapter
-from .upstream import import_upstream, load_state_dict, resolve_module, upstream_path
+from .upstream import import_upstream, load_weights, resolve_module, upstream_path
 
 __all__ = ["REPOSITORIES", "Repository"]
 
@@ -145,9 +145,11 @@ class Repository:
         """A pretrained network as an ensemble member for ``midas-loss generate``.
 
         Args:
-            checkpoint: Upstream checkpoint (weights under :attr:`checkpoint_key`, loaded on
-                the CPU with ``module.`` prefixes stripped); None keeps the random
-                initialisation.
+            checkpoint: Upstream checkpoint, as the upstream and the patched training scripts
+                save it (weights under :attr:`checkpoint_key` or another of
+                :data:`~midas_loss.adapters.upstream.CHECKPOINT_KEYS`, or a state dict itself),
+                loaded on the CPU with ``torch.load(..., weights_only=True)`` and ``module.``
+                prefixes stripped; None keeps the random initialisation.
             repo: The checkout (default: the environment variable :attr:`env`).
             maxdisp: D of the checkpoint (192 for the released ones).
             model: One of :attr:`networks` (None: :attr:`default_network`).
@@ -159,7 +161,9 @@ class Repository:
             (B, maxdisp, H, W).
 
         Raises:
-            ValueError: Unknown ``model``, or no checkout.
+            ValueError: Unknown ``model``, no checkout, or a checkpoint that cannot be loaded
+                safely, holds no state dict or does not fit the network (see
+                :func:`~midas_loss.adapters.upstream.load_weights`).
         """
         names = dict(self.networks)
         model = self.default_network if model is None else model
@@ -168,7 +172,7 @@ class Repository:
         module = import_upstream(upstream_path(repo, self.env))[self.module]
         net = getattr(module, names[model])(maxdisp)
         if checkpoint is not None:
-            net.load_state_dict(load_state_dict(checkpoint, self.checkpoint_key))
+            load_weights(net, checkpoint, self.checkpoint_key, self.title)
         align = bool(align_corners)
         return UpstreamMember(
             net, module, self.regression, self.kind, multiple=self.multiple,

@@ -106,6 +106,22 @@ def add_generate_parser(subparsers: Any) -> argparse.ArgumentParser:
     )
     r.add_argument("--workers", type=int, default=2, help="image reading worker processes")
     r.add_argument("--compress-level", type=int, default=6, help="DEFLATE level 0-9")
+    r.add_argument(
+        "--target-device",
+        choices=("auto", "cpu", "device"),
+        default="auto",
+        help="where targets are built while the members go on: 'cpu' worker processes "
+        "(overlapped), 'device' (after the members, in order), or 'auto' (measured on the "
+        "first image)",
+    )
+    r.add_argument(
+        "--target-workers",
+        type=_optional_int,
+        default=None,
+        metavar="N",
+        help="target worker processes for 'cpu' (default: 1 with the members on the CPU, "
+        "else one per 4 cores, at most 4; 0: on the CPU in the main process)",
+    )
     add_shared_options(r, "no-progress")
     g.set_defaults(func=run_generate)
     return g
@@ -146,6 +162,8 @@ def run_generate(args: argparse.Namespace) -> int:
             workers=args.workers,
             compresslevel=args.compress_level,
             progress=not args.no_progress,
+            target_device=args.target_device,
+            target_workers=args.target_workers,
         )
     except (ValueError, TypeError, OSError) as e:
         print(f"midas-loss generate: error: {e}", file=sys.stderr)

@@ -10,7 +10,8 @@ array and sorted by mu (a counting sort into buckets of mu over [0, num_bins), t
 insertion sort within the buckets), then a few linear passes find the core points, the
 clusters, the border points' clusters and the sums. Rows of pixels (B * H) run in parallel;
 each row allocates its scratch once, copies the points of 32 pixels at a time into a contiguous
-block, and writes its output planes as whole rows.
+block, and writes its output planes as whole rows. The per-pixel steps (:func:`_cluster_pixel`,
+:func:`_write_slots`) are shared with the fused target kernel (:mod:`.target_numba`).
 
 When ``max_clusters`` is not given, the number of output slots K' is the largest cluster count
 of any pixel, known only after clustering: the first pass writes at most ``FIRST_SLOTS`` slots
@@ -215,6 +216,58 @@ def _dbscan_clusters(
     return nc, label_c
 
 
+@njit()
+def _cluster_pixel(
+    gw, gmu, gb, n, num_bins, radius, min_pts, drop_noise, bucket, start, s, sp,
+    kind, cid, right, has_left, seed, cnt, tw, tmu, tb, key, order,
+):  # pragma: no cover - compiled
+    """Cluster one pixel's ``n`` gathered points (valid member points in point order, the label
+    point last): sort, cluster, rank. Returns (number of clusters, the label point's cluster);
+    ``order[:nc]`` holds the clusters in output order and ``cnt``, ``tw``, ``tmu``, ``tb`` their
+    sizes and sums. Scratch of at least ``n`` entries, ``start`` of ``2 * n + 1``."""
+    n_buckets = 2 * n  # buckets of the sort, over [0, num_bins)
+    scale = n_buckets / np.float64(num_bins)
+    for c in range(n_buckets + 1):
+        start[c] = 0
+    for i in range(n):
+        c = _bucket(gmu[i], scale, n_buckets)
+        bucket[i] = c
+        start[c + 1] += 1
+    _sort_points(gmu, bucket, n, start, n_buckets, s, sp)
+    if min_pts <= 2:
+        nc, label_c = _chain_clusters(s, sp, n, radius, min_pts, drop_noise, gw, gb, cnt, tw, tmu, tb)
+    else:
+        nc, label_c = _dbscan_clusters(
+            s, sp, n, radius, min_pts, drop_noise, gw, gb, cnt, tw, tmu, tb, kind, cid, right, has_left, seed,
+        )
+    # Rank: the label cluster first, then by total weight rounded to float32, ties to the
+    # cluster lower in mu (stable insertion).
+    for c in range(nc):
+        key[c] = np.float32(np.inf) if c == label_c else np.float32(tw[c])
+        j = c
+        while j > 0 and key[order[j - 1]] < key[c]:
+            order[j] = order[j - 1]
+            j -= 1
+        order[j] = c
+    return nc, label_c
+
+
+@njit()
+def _write_slots(res, x, k_out, nc, label_c, lab, order, cnt, tw, tmu, tb):  # pragma: no cover
+    """Pixel ``x``'s first ``k_out`` ranked cluster means into ``res[:, :, x]`` (label cluster
+    centred on the label), empty slots (0, 0, 1) after the ``nc`` clusters."""
+    for j in range(k_out):
+        if j < nc:
+            c = order[j]
+            res[j, 0, x] = tw[c] / cnt[c]
+            res[j, 1, x] = lab if c == label_c else tmu[c] / cnt[c]
+            res[j, 2, x] = tb[c] / cnt[c]
+        else:
+            res[j, 0, x] = EMPTY_W
+            res[j, 1, x] = EMPTY_MU
+            res[j, 2, x] = EMPTY_B
+
+
 @njit(parallel=True)
 def _cluster_kernel(
     pts, label, num_bins, radius, min_pts, label_weight, label_scale, drop_noise, redo_above, out, counts
@@ -228,8 +281,6 @@ def _cluster_kernel(
     n_batch, n_pts, _, height, width = pts.shape
     k_out = out.shape[1]
     p = n_pts + 1
-    n_buckets = 2 * p  # buckets of the sort, over [0, num_bins)
-    scale = n_buckets / np.float64(num_bins)
     for row in prange(n_batch * height):
         b = row // height
         y = row - b * height
@@ -237,7 +288,7 @@ def _cluster_kernel(
         gmu = np.empty(p, dtype=pts.dtype)
         gb = np.empty(p, dtype=pts.dtype)
         bucket = np.empty(p, dtype=np.int32)
-        start = np.empty(n_buckets + 1, dtype=np.int32)
+        start = np.empty(2 * p + 1, dtype=np.int32)
         s = np.empty(p, dtype=pts.dtype)  # sorted mu
         sp = np.empty(p, dtype=np.int32)  # position in the gathered points of each sorted point
         kind = np.empty(p, dtype=np.int8)
@@ -269,8 +320,6 @@ def _cluster_kernel(
             nc = 0
             label_c = 0
             if np.isfinite(lab) and lab >= 0 and lab < num_bins:
-                for c in range(n_buckets + 1):
-                    start[c] = 0
                 n = 0
                 for k in range(n_pts):
                     wk = blk[k, 0, j0]
@@ -279,47 +328,20 @@ def _cluster_kernel(
                         gw[n] = wk
                         gmu[n] = mk
                         gb[n] = blk[k, 2, j0]
-                        c = _bucket(mk, scale, n_buckets)
-                        bucket[n] = c
-                        start[c + 1] += 1
                         n += 1
                 gw[n] = label_weight  # the label point comes last
                 gmu[n] = lab
                 gb[n] = label_scale
-                c = _bucket(lab, scale, n_buckets)
-                bucket[n] = c
-                start[c + 1] += 1
                 n += 1
-                _sort_points(gmu, bucket, n, start, n_buckets, s, sp)
-                if min_pts <= 2:
-                    nc, label_c = _chain_clusters(s, sp, n, radius, min_pts, drop_noise, gw, gb, cnt, tw, tmu, tb)
-                else:
-                    nc, label_c = _dbscan_clusters(
-                        s, sp, n, radius, min_pts, drop_noise, gw, gb, cnt, tw, tmu, tb,
-                        kind, cid, right, has_left, seed,
-                    )
-                # Rank: the label cluster first, then by total weight rounded to float32,
-                # ties to the cluster lower in mu (stable insertion).
-                for c in range(nc):
-                    key[c] = np.float32(np.inf) if c == label_c else np.float32(tw[c])
-                    j = c
-                    while j > 0 and key[order[j - 1]] < key[c]:
-                        order[j] = order[j - 1]
-                        j -= 1
-                    order[j] = c
+                nc, label_c = _cluster_pixel(
+                    gw, gmu, gb, n, num_bins, radius, min_pts, drop_noise, bucket, start, s, sp,
+                    kind, cid, right, has_left, seed, cnt, tw, tmu, tb, key, order,
+                )
             if redo_above < 0:
                 counts[b, y, x] = nc
-            for j in range(k_out):
-                if j < nc:
-                    c = order[j]
-                    res[j, 0, x] = tw[c] / cnt[c]
-                    res[j, 1, x] = lab if c == label_c else tmu[c] / cnt[c]
-                    res[j, 2, x] = tb[c] / cnt[c]
-                else:
-                    res[j, 0, x] = EMPTY_W
-                    res[j, 1, x] = EMPTY_MU
-                    res[j, 2, x] = EMPTY_B
-                if redo_above >= 0:  # only some pixels: write them directly
+            _write_slots(res, x, k_out, nc, label_c, lab, order, cnt, tw, tmu, tb)
+            if redo_above >= 0:  # only some pixels: write them directly
+                for j in range(k_out):
                     for ch in range(3):
                         out[b, j, ch, y, x] = res[j, ch, x]
         if redo_above < 0:

@@ -16,7 +16,8 @@ the proof that it equals the paper's loop), for blocks of :data:`BLOCK` pixels o
 
 The edge and peak tests run in the input's dtype (``eps`` and ``sigma`` are cast to it, as
 torch casts a Python scalar), so the peaks and hills are bit-for-bit those of the torch code
-and the loop. Parallel over the B * H image rows.
+and the loop. Parallel over the B * H image rows. Steps 1-3 of one block are
+:func:`_block_modes`, shared with the fused target kernel (:mod:`.target_numba`).
 """
 
 from __future__ import annotations
@@ -65,11 +66,125 @@ for _i in range(64):
     _DE_BRUIJN_TABLE[((_DE_BRUIJN << _i) % (1 << 64)) >> 58] = _i
 
 
+@njit()
+def _block_modes(
+    x, b, h, w0, cols, nj, eps, sigma, k, buf, lmap, rmap, bits, start, lo, hi, key, order, res, kept, table
+):  # pragma: no cover - compiled
+    """Steps 1-3 for ``nj <= block`` pixels of row ``(b, h)``: columns ``w0 .. w0 + nj - 1`` when
+    ``cols[0] < 0``, else columns ``cols[:nj]``. The first
+    ``kept[j] = min(n, k)`` modes of pixel j (n its peaks) go to ``res[:kept[j], :, j]`` in the
+    volume's dtype; the slots after them are not written.
+
+    Scratch (per thread): ``buf`` (D + 2, block), ``lmap`` / ``rmap`` (D, block) int32,
+    ``bits`` ((D + 63) // 64, block) uint64, ``start`` (block,) int32, ``lo`` / ``hi`` / ``order``
+    (D,) int32, ``key`` (D,) of the volume's dtype; ``res`` (>= k, 3, block), ``kept`` (block,).
+    """
+    nd = x.shape[1]
+    nq = (nd + 63) // 64  # 64-bit words of peak flags per pixel
+    magic = np.uint64(_DE_BRUIJN)
+    pad = -np.inf  # virtual bins -1 and D: never an edge a walk crosses, never a peak
+    one = np.uint64(1)
+    # 1. The block's bins, contiguous and padded (the volume's stride along D is H * W).
+    for j in range(nj):
+        buf[0, j] = pad
+        buf[nd + 1, j] = pad
+        start[j] = 0
+    for q in range(nq):
+        for j in range(nj):
+            bits[q, j] = 0
+    if cols[0] < 0:
+        for m in range(nd):
+            for j in range(nj):
+                buf[m + 1, j] = x[b, m, h, w0 + j]
+    else:
+        for m in range(nd):
+            for j in range(nj):
+                buf[m + 1, j] = x[b, m, h, cols[j]]
+    # 2. Vectorized over the block's pixels: where a left walk from each bin stops
+    #    (``lmap``), peak flags as bit sets, and where a right walk stops (``rmap``).
+    for m in range(nd):
+        q = m >> 6
+        sh = np.uint64(m & 63)
+        for j in range(nj):
+            v = buf[m + 1, j]
+            pv = buf[m, j]
+            nv = buf[m + 2, j]
+            s = start[j]
+            s = s if v - pv > sigma else m
+            start[j] = s
+            lmap[m, j] = s
+            bits[q, j] |= np.uint64(_is_peak(pv, v, nv, eps, sigma)) << sh
+    for j in range(nj):
+        rmap[nd - 1, j] = nd - 1
+    for m in range(nd - 2, -1, -1):
+        for j in range(nj):
+            r = rmap[m + 1, j]
+            rmap[m, j] = r if buf[m + 1, j] - buf[m + 2, j] > sigma else m
+    # 3. Per pixel: its peaks in bin order (set bits, lowest first), shared valleys,
+    #    extraction order, interval sums.
+    for j in range(nj):
+        n = 0
+        for q in range(nq):
+            word = bits[q, j]
+            while word != 0:
+                t = word & (~word + one)  # lowest set bit
+                m = q * 64 + table[(t * magic) >> np.uint64(58)]
+                lo[n] = lmap[m, j]
+                hi[n] = rmap[m, j]
+                key[n] = buf[m + 1, j]
+                n += 1
+                word ^= t
+        # A valley shared by neighbouring hills belongs to the peak extracted first.
+        for i in range(1, n):
+            if hi[i - 1] == lo[i]:
+                if key[i - 1] >= key[i]:
+                    lo[i] += 1
+                else:
+                    hi[i - 1] -= 1
+        # Value descending, ties to the smaller bin: ranks by counting (branch-free) for
+        # few peaks, a stable insertion sort of the first min(n, k) places for many.
+        nk = min(n, k)
+        if n <= 32:
+            for i in range(n):
+                ki = key[i]
+                r = 0
+                for i2 in range(n):
+                    kj = key[i2]
+                    r += (kj > ki) | ((kj == ki) & (i2 < i))
+                if r < nk:
+                    order[r] = i
+        else:
+            for i0 in range(n):
+                v = key[i0]
+                i = min(i0, nk)
+                while i > 0 and key[order[i - 1]] < v:
+                    if i < nk:
+                        order[i] = order[i - 1]
+                    i -= 1
+                if i < nk:
+                    order[i] = i0
+        kept[j] = nk
+        for s in range(nk):  # direct float64 sums over the interval
+            i = order[s]
+            s0 = 0.0
+            s1 = 0.0
+            for d in range(lo[i], hi[i] + 1):
+                qv = np.float64(buf[d + 1, j])
+                s0 += qv
+                s1 += qv * d
+            mu = s1 / s0
+            s2 = 0.0
+            for d in range(lo[i], hi[i] + 1):
+                s2 += np.float64(buf[d + 1, j]) * abs(d - mu)
+            res[s, 0, j] = s0
+            res[s, 1, j] = mu
+            res[s, 2, j] = s2 / s0
+
+
 @njit(parallel=True)
 def _modes_kernel(x, eps, sigma, k, out, block, table):  # pragma: no cover - compiled
     nb, nd, nh, nw = x.shape
-    nq = (nd + 63) // 64  # 64-bit words of peak flags per pixel
-    magic = np.uint64(_DE_BRUIJN)
+    nq = (nd + 63) // 64
     for row in prange(nb * nh):
         b = row // nh
         h = row - b * nh
@@ -83,104 +198,18 @@ def _modes_kernel(x, eps, sigma, k, out, block, table):  # pragma: no cover - co
         key = np.empty(nd, x.dtype)
         order = np.empty(nd, np.int32)
         res = np.empty((k, 3, block), out.dtype)
-        pad = -np.inf  # virtual bins -1 and D: never an edge a walk crosses, never a peak
-        one = np.uint64(1)
+        kept = np.empty(block, np.int64)
+        cols = np.full(1, -1, np.int64)  # contiguous blocks of columns
         for w0 in range(0, nw, block):
             nj = min(block, nw - w0)
-            # 1. The block's bins, contiguous and padded (the volume's stride along D is H * W).
+            _block_modes(
+                x, b, h, w0, cols, nj, eps, sigma, k, buf, lmap, rmap, bits, start, lo, hi, key, order, res, kept, table
+            )
             for j in range(nj):
-                buf[0, j] = pad
-                buf[nd + 1, j] = pad
-                start[j] = 0
-            for q in range(nq):
-                for j in range(nj):
-                    bits[q, j] = 0
-            for m in range(nd):
-                for j in range(nj):
-                    buf[m + 1, j] = x[b, m, h, w0 + j]
-            # 2. Vectorized over the block's pixels: where a left walk from each bin stops
-            #    (``lmap``), peak flags as bit sets, and where a right walk stops (``rmap``).
-            for m in range(nd):
-                q = m >> 6
-                sh = np.uint64(m & 63)
-                for j in range(nj):
-                    v = buf[m + 1, j]
-                    pv = buf[m, j]
-                    nv = buf[m + 2, j]
-                    s = start[j]
-                    s = s if v - pv > sigma else m
-                    start[j] = s
-                    lmap[m, j] = s
-                    bits[q, j] |= np.uint64(_is_peak(pv, v, nv, eps, sigma)) << sh
-            for j in range(nj):
-                rmap[nd - 1, j] = nd - 1
-            for m in range(nd - 2, -1, -1):
-                for j in range(nj):
-                    r = rmap[m + 1, j]
-                    rmap[m, j] = r if buf[m + 1, j] - buf[m + 2, j] > sigma else m
-            # 3. Per pixel: its peaks in bin order (set bits, lowest first), shared valleys,
-            #    extraction order, interval sums.
-            for j in range(nj):
-                n = 0
-                for q in range(nq):
-                    word = bits[q, j]
-                    while word != 0:
-                        t = word & (~word + one)  # lowest set bit
-                        m = q * 64 + table[(t * magic) >> np.uint64(58)]
-                        lo[n] = lmap[m, j]
-                        hi[n] = rmap[m, j]
-                        key[n] = buf[m + 1, j]
-                        n += 1
-                        word ^= t
-                # A valley shared by neighbouring hills belongs to the peak extracted first.
-                for i in range(1, n):
-                    if hi[i - 1] == lo[i]:
-                        if key[i - 1] >= key[i]:
-                            lo[i] += 1
-                        else:
-                            hi[i - 1] -= 1
-                # Value descending, ties to the smaller bin: ranks by counting (branch-free) for
-                # few peaks, a stable insertion sort of the first min(n, k) places for many.
-                kept = min(n, k)
-                if n <= 32:
-                    for i in range(n):
-                        ki = key[i]
-                        r = 0
-                        for i2 in range(n):
-                            kj = key[i2]
-                            r += (kj > ki) | ((kj == ki) & (i2 < i))
-                        if r < kept:
-                            order[r] = i
-                else:
-                    for i0 in range(n):
-                        v = key[i0]
-                        i = min(i0, kept)
-                        while i > 0 and key[order[i - 1]] < v:
-                            if i < kept:
-                                order[i] = order[i - 1]
-                            i -= 1
-                        if i < kept:
-                            order[i] = i0
-                for s in range(k):
-                    if s < kept:  # direct float64 sums over the interval
-                        i = order[s]
-                        s0 = 0.0
-                        s1 = 0.0
-                        for d in range(lo[i], hi[i] + 1):
-                            qv = np.float64(buf[d + 1, j])
-                            s0 += qv
-                            s1 += qv * d
-                        mu = s1 / s0
-                        s2 = 0.0
-                        for d in range(lo[i], hi[i] + 1):
-                            s2 += np.float64(buf[d + 1, j]) * abs(d - mu)
-                        res[s, 0, j] = s0
-                        res[s, 1, j] = mu
-                        res[s, 2, j] = s2 / s0
-                    else:
-                        res[s, 0, j] = 0.0
-                        res[s, 1, j] = 0.0
-                        res[s, 2, j] = 1.0
+                for s in range(kept[j], k):  # unused slots: the empty slot (0, 0, 1)
+                    res[s, 0, j] = 0.0
+                    res[s, 1, j] = 0.0
+                    res[s, 2, j] = 1.0
             # 4. The block's results, a contiguous run of each output plane.
             for s in range(k):
                 for c in range(3):

@@ -1,5 +1,5 @@
 """The authors' release (``preset="official"``): its mode split, chain clustering, label
-correction, valid-pixel rule and loss target. The only place ``preset="official"`` dispatches to.
+correction, valid-pixel rule, loss target and whole target (:func:`official_target`). The only place ``preset="official"`` dispatches to.
 
 Internal API (used by :mod:`midas_loss.target`, :mod:`midas_loss.losses` and
 :mod:`midas_loss.presets`); the user-facing name is :func:`midas_loss.official_label_correction`.
@@ -10,6 +10,7 @@ from .correction import official_label_correction
 from .loss import OFFICIAL_SUM_ATOL, official_loss_target
 from .masks import official_valid_disparity
 from .modes import RELEASE_ROUNDS, official_find_modes
+from .target import official_target
 
 __all__ = [
     "OFFICIAL_SUM_ATOL",
@@ -19,5 +20,6 @@ __all__ = [
     "official_find_modes",
     "official_label_correction",
     "official_loss_target",
+    "official_target",
     "official_valid_disparity",
 ]

@@ -4,6 +4,15 @@ This reproduces what the authors' released code (xxxupeng/MIDAS at 98b5a0f, ``ge
 ``mode_clustering`` and the generation loop around it) computes, vectorized over all pixels;
 the paper preset's DBSCAN lives in :mod:`midas_loss.clustering`. Pixels are processed in row
 chunks of at most :data:`CHUNK_ELEMENTS` work-space elements.
+
+The chain sums (of w, mu and b) are accumulated over the sorted points in one fixed order,
+:func:`ordered_sum`: runs of ``2 ** sum_level_power(N)`` points (16 below 2 ** 20 points) summed
+from zero, folded into up to three coarser partial sums. That is the grouping torch's CPU
+``sum`` over a reduced dimension uses on its vectorized path; written out, it no longer depends
+on where a pixel lies in its chunk, on the thread count or on the SIMD width (torch sums the
+columns left over by its vector blocks in another order), so a pixel's target does not depend
+on the image around it, and the compiled kernel (:mod:`midas_loss.kernels.official_numba`)
+can use the same order.
 """
 
 from __future__ import annotations
@@ -23,10 +32,63 @@ from ..core.slots import EMPTY_SLOT
 from ..kernels.chunks import row_ranges, rows_per_chunk
 from .modes import CHUNK_ELEMENTS, RELEASE_ROUNDS
 
-__all__ = ["CHUNK_ELEMENTS", "RELEASE_LABEL_REPEATS", "official_cluster_modes"]
+__all__ = [
+    "CHUNK_ELEMENTS",
+    "RELEASE_LABEL_REPEATS",
+    "SUM_LEVELS",
+    "official_cluster_modes",
+    "ordered_sum",
+    "sum_level_power",
+]
 
 #: How many times the release's generation loop appends the label point.
 RELEASE_LABEL_REPEATS: int = 3
+
+#: Partial-sum levels of :func:`ordered_sum` (those of torch's CPU ``multi_row_sum``).
+SUM_LEVELS: int = 4
+
+
+def sum_level_power(num: int) -> int:
+    """log2 of the run length of :func:`ordered_sum` over ``num`` points (internal API):
+    ``max(4, ceil(log2(num)) // SUM_LEVELS)``, with ``ceil(log2(num)) = 1`` for ``num <= 2``."""
+    ceil_log2 = 1 if num <= 2 else int(num - 1).bit_length()
+    return max(4, ceil_log2 // SUM_LEVELS)
+
+
+def ordered_sum(t: Tensor) -> Tensor:
+    """Sum over dim 1 in the fixed order described in the module docstring (internal API).
+
+    Args:
+        t: C channels of N terms per pixel.
+
+    Returns:
+        The C sums per pixel.
+
+    Shape:
+        - t: (C, N, n)
+        - output: (C, n)
+    """
+    num = t.shape[1]
+    power = sum_level_power(num)
+    step = 1 << power
+    mask = step - 1
+    acc = t.new_zeros((SUM_LEVELS, t.shape[0], t.shape[2]))
+    i = 0
+    while i + step <= num:
+        for _ in range(step):
+            acc[0].add_(t[:, i])
+            i += 1
+        for j in range(1, SUM_LEVELS):
+            acc[j].add_(acc[j - 1])
+            acc[j - 1].zero_()
+            if i & (mask << (j * power)):
+                break
+    while i < num:
+        acc[0].add_(t[:, i])
+        i += 1
+    for j in range(1, SUM_LEVELS):
+        acc[0].add_(acc[j])
+    return acc[0]
 
 
 def _cluster_chunk(
@@ -71,6 +133,7 @@ def _cluster_chunk(
         link_l[1:] = both & (s[:-1] >= s[1:] - radius)
     pos = torch.arange(npts, device=device).unsqueeze(1)
     alive = vs.clone()
+    vals = torch.stack([ws, locs_s, bs])  # (3, npts, n): the summed channels
     out = torch.empty(rounds, 3, n, dtype=dtype, device=device)
     for k in range(rounds):
         cand_w = torch.where(alive, ws, -torch.inf)
@@ -85,9 +148,12 @@ def _cluster_chunk(
         count = cm.sum(0)
         safe = torch.where(count > 0, count, 1.0)
         ok = has & (count >= min_pts)
-        out[k, 0] = torch.where(ok, (cm * ws * alive).sum(0) / safe, 0.0)
-        out[k, 1] = torch.where(ok, (cm * locs_s).sum(0) / safe, 0.0)
-        out[k, 2] = torch.where(ok, (cm * bs).sum(0) / safe, EMPTY_SLOT[2])
+        terms = vals * cm
+        terms[0] *= alive
+        sums = ordered_sum(terms) / safe
+        out[k, 0] = torch.where(ok, sums[0], 0.0)
+        out[k, 1] = torch.where(ok, sums[1], 0.0)
+        out[k, 2] = torch.where(ok, sums[2], EMPTY_SLOT[2])
         alive = alive & ~chain
     empty = torch.tensor(EMPTY_SLOT, dtype=dtype, device=device).view(1, 3, 1)
     return torch.where(label_ok.view(1, 1, n), out, empty)

@@ -17,7 +17,14 @@ every ensemble member, fuses the members' modes with the label via
   its own files; rank 0 prints the combined summary. Results do not depend on the number of
   processes (one image at a time, batch size 1).
 
-The summary's statistics are described in :mod:`.summary`.
+* ``target_device`` (``--target-device``): targets are built and written either right after
+  the members on their device, or by CPU worker processes while the members run on the next
+  image (at most ``max_in_flight`` images handed over; see :mod:`.pipeline`); ``"auto"``
+  measures the first image and chooses. With the members on the CPU the files are the same
+  either way.
+
+The summary's statistics (and each stage's time, and their overlap) are described in
+:mod:`.summary`.
 """
 
 from __future__ import annotations
@@ -28,34 +35,32 @@ import os
 import sys
 import time
 from collections.abc import Callable, Mapping
-from concurrent.futures import Future, ThreadPoolExecutor
 from typing import Any, Literal
 
 import torch
-from torch import Tensor, nn
+from torch import nn
 
-from .._version import __version__
 from ..core.checks import check_choice, check_number, check_optional_int
 from ..core.progress import Progress
-from ..core.slots import pad_slots
-from ..io.cache import (
-    CACHE_SUFFIX,
-    FORMAT_NAME,
-    FORMAT_VERSION,
-    save_target,
-)
+from ..io.cache import CACHE_SUFFIX
 from ..io.filelist import StereoSample, cache_path_for, read_filelist
 from ..io.images import Normalize
+from ._loop import TargetLoop, print_failure
 from .dist import Shards
 from .ensemble import EnsembleLike, resolve_ensemble
-from .inference import PRECISIONS, Precision, autocast_dtype, run_padded
+from .inference import PRECISIONS, Precision, autocast_dtype
 from .resume import scan_cache
 from .samples import PairReader, image_size
-from .summary import GenerationSummary, ImageStats, disk_estimate, image_stats
+from .stages import WriteSettings
+from .summary import GenerationSummary, disk_estimate
 
 __all__ = ["generate_targets"]
 
 Verify = Literal["full", "quick"]
+TargetDevice = Literal["auto", "cpu", "device"]
+
+#: The ``target_device`` choices (see :func:`generate_targets`).
+TARGET_DEVICES: tuple[str, ...] = ("auto", "cpu", "device")
 
 @dataclasses.dataclass(frozen=True)
 class _Job:
@@ -78,6 +83,9 @@ class _Job:
     workers: int
     compresslevel: int
     progress: bool
+    target_device: str
+    target_workers: int | None
+    max_in_flight: int | None
 
     def metadata(self, ensemble: str) -> dict[str, Any]:
         """The settings stored in (and compared with) every cache file, JSON-normalised."""
@@ -122,6 +130,9 @@ def generate_targets(
     compresslevel: int = 6,
     progress: bool = True,
     log: Callable[[str], None] | None = None,
+    target_device: TargetDevice = "auto",
+    target_workers: int | None = None,
+    max_in_flight: int | None = None,
 ) -> GenerationSummary:
     """Generate and cache MIDAS targets for every sample of a file list.
 
@@ -148,6 +159,17 @@ def generate_targets(
         compresslevel: DEFLATE level of the cache files.
         progress: Progress bar (tqdm, when installed) on rank 0.
         log: Where rank 0's messages go (default: ``print`` to stderr).
+        target_device: Where targets are built and written while the members go on:
+            ``"device"``: right after the members, on their device (writing in a thread);
+            ``"cpu"``: in ``target_workers`` CPU worker processes, overlapped with the
+            members; ``"auto"``: measured on the first image (see
+            :func:`~midas_loss.offline.pipeline.choose_target_device`). The files are the
+            same either way when the device is the CPU.
+        target_workers: Worker processes for ``"cpu"`` (``None``: one when the members run
+            on the CPU, else one per four cores, at most four; 0: build on the CPU in this
+            process, in order).
+        max_in_flight: Images handed to the workers and not yet written, at most (``None``:
+            twice the workers); bounds the memory the volumes take.
 
     Returns:
         The summary, combined over all ranks (the same on every rank).
@@ -166,6 +188,14 @@ def generate_targets(
     limit = check_optional_int("limit", limit, minimum=0)
     check_number("workers", workers, minimum=0, integer=True)
     check_number("compresslevel", compresslevel, minimum=0, maximum=9, integer=True)
+    check_choice("target_device", target_device, TARGET_DEVICES)
+    target_workers = check_optional_int("target_workers", target_workers, minimum=0)
+    max_in_flight = check_optional_int("max_in_flight", max_in_flight, minimum=1)
+    if max_in_flight is not None and target_workers and max_in_flight < target_workers:
+        raise ValueError(
+            f"max_in_flight: expected at least target_workers = {target_workers}, "
+            f"got {max_in_flight}"
+        )
     if target is None:
         target = MidasTarget()
     elif isinstance(target, Mapping):
@@ -192,6 +222,9 @@ def generate_targets(
         workers=workers,
         compresslevel=compresslevel,
         progress=progress,
+        target_device=target_device,
+        target_workers=target_workers,
+        max_in_flight=max_in_flight,
     )
 
     shards = Shards()
@@ -279,12 +312,17 @@ def _generate(
     members = [m.to(dev).eval() for m in members]
     target = job.target.to(dev)
     hp = dict(getattr(target, "hparams", {}))
-    slots = hp.get("max_clusters")
-    lw, ls = hp.get("label_weight"), hp.get("label_scale")
-    member_names = [type(m).__name__ for m in members]
-    cast = autocast_dtype(job.precision)
-    stored_dtype = torch.float16 if job.dtype == "float16" else torch.float32
 
+    ws = WriteSettings(
+        settings=settings,
+        dtype=job.dtype,
+        compresslevel=job.compresslevel,
+        pad_to=job.pad_to,
+        members=[type(m).__name__ for m in members],
+        slots=hp.get("max_clusters"),
+        label_weight=hp.get("label_weight"),
+        label_scale=hp.get("label_scale"),
+    )
     loader = torch.utils.data.DataLoader(
         PairReader(todo, job.normalize),
         batch_size=None,
@@ -294,90 +332,18 @@ def _generate(
     bar = Progress(
         len(todo), "generate", unit="img", enabled=job.progress and shards.rank == 0, every=10.0
     )
-    pending: list[tuple[Future[int], str, ImageStats]] = []
-
-    def finish(block: bool) -> None:
-        while pending and (block or pending[0][0].done()):
-            fut, path, stats = pending.pop(0)
-            try:
-                summary.add_written(fut.result(), stats)
-            except Exception as e:
-                summary.failed.append((path, f"{type(e).__name__}: {e}"))
-
-    with bar, ThreadPoolExecutor(max_workers=1) as writer:
-        for j, left, right, disp, err in loader:
-            s = todo[j]
-            path = job.cache_path(s)
-            try:
-                if err is not None:
-                    raise RuntimeError(err)
-                params, num_bins = _one(members, target, left, right, disp, dev, job.pad_to, cast)
-                if slots is not None and params.shape[0] < slots:
-                    params = pad_slots(params, slots)
-                stored = params.to(stored_dtype)
-                stats = image_stats(stored, lw, ls)
-                h, w = int(stored.shape[-2]), int(stored.shape[-1])
-                meta = {
-                    "format": FORMAT_NAME,
-                    "format_version": FORMAT_VERSION,
-                    "package_version": __version__,
-                    "settings": settings,
-                    "num_bins": num_bins,
-                    "num_slots": int(stored.shape[0]),
-                    "image_size": [h, w],
-                    "padded_size": [h + (-h % job.pad_to), w + (-w % job.pad_to)],
-                    "members": member_names,
-                    "source": {"left": s.left, "right": s.right, "disparity": s.disparity},
-                }
-                fut = writer.submit(
-                    save_target,
-                    path,
-                    stored.numpy(),
-                    meta,
-                    dtype=job.dtype,
-                    compresslevel=job.compresslevel,
-                )
-                pending.append((fut, path, stats))
-            except Exception as e:
-                print(
-                    f"[rank {shards.rank}] FAILED {path}: {type(e).__name__}: {e}",
-                    file=sys.stderr,
-                    flush=True,
-                )
-                summary.failed.append((path, f"{type(e).__name__}: {e}"))
-            finish(block=len(pending) > 2)
-            bar.update(1)
-        finish(block=True)
-
-
-def _one(
-    members: list[nn.Module],
-    target: nn.Module,
-    left: Tensor,
-    right: Tensor,
-    disp: Tensor,
-    dev: torch.device,
-    pad_to: int,
-    cast: torch.dtype | None,
-) -> tuple[Tensor, int]:
-    """The target of one pair and the members' D.
-
-    Shape:
-        - left, right: (3, H, W)
-        - disp: (H, W)
-        - output: (K, 3, H, W)
-    """
-    left_p, right_p = left[None].to(dev), right[None].to(dev)
-    vols = []
-    with torch.inference_mode():
-        for k, m in enumerate(members):
-            v = run_padded(m, left_p, right_p, pad_to=pad_to, cast=cast, who=f"ensemble member {k}")
-            vols.append(v.contiguous())
-        d = vols[0].shape[1]
-        for k, v in enumerate(vols[1:], start=1):
-            if v.shape[1] != d:
-                raise ValueError(
-                    f"ensemble member {k}: expected D = {d} bins like member 0, got {v.shape[1]}"
-                )
-        params = target(vols, disp[None].to(dev, torch.float32))
-    return params[0].float().cpu(), int(d)
+    loop = TargetLoop(
+        members,
+        target,
+        dev,
+        ws,
+        target_device=job.target_device,
+        target_workers=job.target_workers,
+        max_in_flight=job.max_in_flight,
+        pad_to=job.pad_to,
+        cast=autocast_dtype(job.precision),
+        summary=summary,
+        fail=print_failure(shards.rank),
+    )
+    with bar:
+        loop.run(loader, todo, [job.cache_path(s) for s in todo], bar)

@@ -57,6 +57,18 @@ class GenerationSummary:
         bytes_written: Total size of the written files.
         dry_run: Nothing was generated.
         world_size: Number of processes.
+        inference_seconds: Time the members ran (summed over images and ranks).
+        target_seconds: Time spent building targets (``MidasTarget``, slot padding, casting
+            and statistics), summed over images, workers and ranks.
+        write_seconds: Time spent writing cache files, summed likewise.
+        overlap_seconds: Time during which the members ran while a target was being built or
+            written (summed over ranks): between 0 and the smaller of ``inference_seconds``
+            and ``target_seconds + write_seconds``.
+        target_device: Where the targets were built: ``"device"`` (after the members, in
+            order) or ``"cpu"`` (worker processes, overlapped); ranks that differ are joined
+            with ``"/"``.
+        target_workers: Target worker processes (per rank; 0 without workers).
+        peak_in_flight: Most images handed to the workers and not yet written at one time.
     """
 
     total: int = 0
@@ -72,6 +84,13 @@ class GenerationSummary:
     bytes_written: int = 0
     dry_run: bool = False
     world_size: int = 1
+    inference_seconds: float = 0.0
+    target_seconds: float = 0.0
+    write_seconds: float = 0.0
+    overlap_seconds: float = 0.0
+    target_device: str = ""
+    target_workers: int = 0
+    peak_in_flight: int = 0
 
     def add_written(self, nbytes: int, stats: ImageStats) -> None:
         """Count one written file of ``nbytes`` bytes with its statistics."""
@@ -98,6 +117,17 @@ class GenerationSummary:
             bytes_written=self.bytes_written + other.bytes_written,
             dry_run=self.dry_run,
             world_size=max(self.world_size, other.world_size),
+            inference_seconds=self.inference_seconds + other.inference_seconds,
+            target_seconds=self.target_seconds + other.target_seconds,
+            write_seconds=self.write_seconds + other.write_seconds,
+            overlap_seconds=self.overlap_seconds + other.overlap_seconds,
+            target_device="/".join(
+                dict.fromkeys(
+                    d for t in (self.target_device, other.target_device) for d in t.split("/") if d
+                )
+            ),
+            target_workers=max(self.target_workers, other.target_workers),
+            peak_in_flight=max(self.peak_in_flight, other.peak_in_flight),
         )
 
     def format(self) -> str:
@@ -112,6 +142,13 @@ class GenerationSummary:
                 else ""
             ),
         ]
+        if self.target_device:
+            workers = f", {self.target_workers} worker(s)" if self.target_workers else ""
+            lines.append(
+                f"stages: inference {self.inference_seconds:.1f} s, target "
+                f"{self.target_seconds:.1f} s, writing {self.write_seconds:.1f} s, overlapped "
+                f"{self.overlap_seconds:.1f} s (targets on {self.target_device}{workers})"
+            )
         if self.regenerated:
             lines.append(f"regenerated {len(self.regenerated)} corrupt/truncated file(s)")
         if self.done:

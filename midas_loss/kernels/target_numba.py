@@ -1,0 +1,222 @@
+"""Fused compiled CPU kernel of the paper preset's target (internal API; needs numba).
+
+:func:`midas_loss.midas_target` with ``preset="paper"`` is Algorithm 1 on every member
+(:func:`midas_loss.find_modes`) followed by DBSCAN along mu with the label point and cluster
+means (:func:`midas_loss.cluster_modes`). Run one after the other, the second step needs every
+member's modes for the whole image at once (about 60 slots per member on noisy volumes). This
+kernel does both per block of :data:`~midas_loss.kernels.modes_numba.BLOCK` pixels of a row, with
+per-thread scratch only:
+
+1. for each member in turn, Algorithm 1 on the block's pixels
+   (:func:`~midas_loss.kernels.modes_numba._block_modes`, the code of the modes kernel: the same
+   edge and peak tests in the volume's dtype, the same extraction order, the same float64 sums,
+   the results rounded to the volume's dtype), keeping the first ``max_modes`` modes of each
+   pixel in extraction order (all of them when ``max_modes`` is None);
+2. per pixel, the modes with ``w > 0`` and a finite mu, member after member in extraction order,
+   then the label point, are clustered and ranked by
+   :func:`~midas_loss.kernels.cluster_numba._cluster_pixel` and written by
+   :func:`~midas_loss.kernels.cluster_numba._write_slots` (the code of the clustering kernel:
+   the same sort, DBSCAN rules, sums, ranking and label cluster centred on the label).
+
+The points reach the clustering in the same order and with the same values as when the two
+kernels run one after the other (the empty slots that pad each member's modes to a common K
+have ``w = 0`` and never join), so the result is the same bit for bit.
+
+When ``max_clusters`` is None the number of output slots K' is the largest cluster count over
+all pixels, known only at the end: as in the clustering kernel, a first pass writes at most
+:data:`~midas_loss.kernels.cluster_numba.FIRST_SLOTS` slots and every pixel's count, and a
+second pass recomputes only the pixels with more clusters (gathered into blocks), writing them.
+Rows of pixels (B * H) run in parallel.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from ..core.slots import fill_empty
+from .cluster_numba import FIRST_SLOTS, _cluster_pixel, _write_slots
+from .modes_numba import _DE_BRUIJN_TABLE, BLOCK, _block_modes
+from .runtime import as_array, njit, prange, run, scalar
+
+__all__ = ["target_numba"]
+
+
+@njit(parallel=True)
+def _target_kernel(
+    xs, label, num_bins, eps, sigma, k, radius, min_pts, label_weight, label_scale, drop_noise, redo_above, out,
+    counts, block, table,
+):  # pragma: no cover - compiled (numba does not report coverage)
+    """Target of every pixel from the members ``xs`` (a tuple of M (B, D, H, W) volumes) and
+    the labels ``label`` (B, H, W), ``k`` modes at most per member and pixel.
+
+    Writes the first ``out.shape[1]`` ranked clusters into ``out``, empty slots (0, 0, 1) after
+    them. ``redo_above < 0``: every pixel, and its cluster count goes to ``counts``; otherwise
+    only the pixels whose ``counts`` exceed ``redo_above`` (``counts`` is read).
+    """
+    n_members = len(xs)
+    nb, nd, nh, nw = xs[0].shape
+    k_out = out.shape[1]
+    nq = (nd + 63) // 64
+    p = n_members * k + 1  # points of a pixel at most: every kept mode, then the label point
+    dt = out.dtype
+    for row in prange(nb * nh):
+        b = row // nh
+        y = row - b * nh
+        # Algorithm 1's scratch.
+        buf = np.empty((nd + 2, block), dt)
+        lmap = np.empty((nd, block), np.int32)
+        rmap = np.empty((nd, block), np.int32)
+        bits = np.empty((nq, block), np.uint64)
+        start_run = np.empty(block, np.int32)
+        lo = np.empty(nd, np.int32)
+        hi = np.empty(nd, np.int32)
+        peak = np.empty(nd, dt)
+        rank = np.empty(nd, np.int32)
+        modes = np.empty((n_members, k, 3, block), dt)  # the block's kept modes, per member
+        kept = np.empty((n_members, block), np.int64)
+        # The clustering's scratch.
+        gw = np.empty(p, dt)
+        gmu = np.empty(p, dt)
+        gb = np.empty(p, dt)
+        bucket = np.empty(p, np.int32)
+        start = np.empty(2 * p + 1, np.int32)
+        s = np.empty(p, dt)
+        sp = np.empty(p, np.int32)
+        kind = np.empty(p, np.int8)
+        cid = np.empty(p, np.int64)
+        right = np.empty(p, np.int64)
+        has_left = np.empty(p, np.bool_)
+        seed = np.empty(p, np.int64)
+        cnt = np.empty(p, dt)
+        tw = np.empty(p, dt)
+        tmu = np.empty(p, dt)
+        tb = np.empty(p, dt)
+        key = np.empty(p, np.float32)
+        order = np.empty(p, np.int64)
+        res = np.empty((k_out, 3, nw), dt)  # the row's output
+        cols = np.empty(block, np.int64)  # the second pass's columns
+        pos = 0  # the next column of the row
+        while pos < nw:
+            # The next block of pixels: contiguous columns in the first pass, the next busy
+            # ones in the second.
+            if redo_above < 0:
+                w0 = pos
+                nj = min(block, nw - pos)
+                pos += nj
+                cols[0] = -1
+            else:
+                w0 = 0
+                nj = 0
+                while pos < nw and nj < block:
+                    if counts[b, y, pos] > redo_above:
+                        cols[nj] = pos
+                        nj += 1
+                    pos += 1
+                if nj == 0:
+                    break
+            any_label = False
+            for j in range(nj):
+                lab = label[b, y, w0 + j if cols[0] < 0 else cols[j]]
+                any_label |= np.isfinite(lab) and lab >= 0 and lab < num_bins
+            if any_label:  # no label in the block: no target, no modes needed
+                for m in range(n_members):
+                    _block_modes(
+                        xs[m], b, y, w0, cols, nj, eps, sigma, k, buf, lmap, rmap, bits, start_run, lo, hi, peak,
+                        rank, modes[m], kept[m], table,
+                    )
+            for j in range(nj):
+                x = w0 + j if cols[0] < 0 else cols[j]
+                lab = label[b, y, x]
+                nc = 0
+                label_c = 0
+                if np.isfinite(lab) and lab >= 0 and lab < num_bins:
+                    n = 0
+                    for m in range(n_members):
+                        for i in range(kept[m, j]):
+                            wk = modes[m, i, 0, j]
+                            mk = modes[m, i, 1, j]
+                            if wk > 0 and np.isfinite(mk):
+                                gw[n] = wk
+                                gmu[n] = mk
+                                gb[n] = modes[m, i, 2, j]
+                                n += 1
+                    gw[n] = label_weight  # the label point comes last
+                    gmu[n] = lab
+                    gb[n] = label_scale
+                    n += 1
+                    nc, label_c = _cluster_pixel(
+                        gw, gmu, gb, n, num_bins, radius, min_pts, drop_noise, bucket, start, s, sp,
+                        kind, cid, right, has_left, seed, cnt, tw, tmu, tb, key, order,
+                    )
+                if redo_above < 0:
+                    counts[b, y, x] = nc
+                _write_slots(res, x, k_out, nc, label_c, lab, order, cnt, tw, tmu, tb)
+                if redo_above >= 0:  # only some pixels: write them directly
+                    for jj in range(k_out):
+                        for ch in range(3):
+                            out[b, jj, ch, y, x] = res[jj, ch, x]
+        if redo_above < 0:
+            # Whole rows at once: cheaper than writing the K' * 3 output planes pixel by pixel.
+            for jj in range(k_out):
+                for ch in range(3):
+                    out[b, jj, ch, y, :] = res[jj, ch, :]
+
+
+def target_numba(
+    members: Sequence[Tensor],
+    disp: Tensor,
+    *,
+    eps: float,
+    sigma: float,
+    radius: float,
+    min_pts: int,
+    label_weight: float,
+    label_scale: float,
+    max_modes: int | None,
+    max_clusters: int | None,
+    drop_noise: bool,
+) -> Tensor:
+    """:func:`midas_loss.midas_target` (paper preset) with the fused kernel on validated inputs.
+
+    ``members`` must be float32 or float64 CPU volumes of one dtype, the compute dtype; they
+    are read in place when contiguous (else copied). ``disp`` is converted to that dtype.
+    ``radius`` is clamped to the dtype's largest finite value, as
+    :func:`midas_loss.cluster_modes` does. The kernel is compiled once per dtype and number of
+    members.
+
+    Shape:
+        - members: M x (B, D, H, W)
+        - disp: (B, H, W)
+        - output: (B, K', 3, H, W), K' = ``max_clusters`` or the largest cluster count.
+    """
+    dt = members[0].dtype
+    b_, d, h, w = members[0].shape
+    xs = tuple(as_array(m.contiguous()) for m in members)
+    label = as_array(disp.to(dt).contiguous())
+    # Per member and pixel at most D modes (every bin a peak, on a plateau).
+    k = max_modes if max_modes is not None else d
+    slots = max_clusters if max_clusters is not None else FIRST_SLOTS
+    counts = np.zeros((b_, h, w), dtype=np.int64)
+    out = torch.empty(b_, slots, 3, h, w, dtype=dt)
+    args = (
+        scalar(d, dt), scalar(eps, dt), scalar(sigma, dt), int(k), scalar(min(float(radius), float(torch.finfo(dt).max)), dt),
+        int(min_pts), scalar(label_weight, dt), scalar(label_scale, dt), bool(drop_noise),
+    )
+    if counts.size:
+        run(_target_kernel, xs, label, *args, -1, as_array(out), counts, BLOCK, _DE_BRUIJN_TABLE)
+    if max_clusters is not None:
+        return out
+    k_out = int(counts.max()) if counts.size else 0
+    if k_out <= slots:
+        return out if k_out == slots else out[:, :k_out].clone()
+    # Some pixels have more clusters than the first pass kept: compute them again.
+    full = torch.empty(b_, k_out, 3, h, w, dtype=dt)
+    full[:, :slots] = out
+    del out
+    fill_empty(full[:, slots:], dim=2)
+    run(_target_kernel, xs, label, *args, slots, as_array(full), counts, BLOCK, _DE_BRUIJN_TABLE)
+    return full

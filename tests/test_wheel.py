@@ -1,0 +1,133 @@
+"""The built wheel and sdist ship the adapter patches; an installed wheel applies them.
+
+Builds the wheel (``pip wheel --no-deps --no-build-isolation``) and the sdist from a copy of the
+source tree, checks that both hold the patch files byte for byte (the wheel, and the wheel built
+from the sdist, every package too),
+installs the wheel (not editable) into a fresh ``--system-site-packages`` venv, so torch is
+reused, and there applies, inspects and reverts the shipped patches on fake upstream checkouts
+without ``MIDAS_ADAPTERS_DIR``.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import os
+import shutil
+import subprocess
+import sys
+import tarfile
+import zipfile
+from pathlib import Path
+
+import pytest
+from test_adapters_patching import upstream_fake
+
+from midas_loss.adapters.repositories import REPOSITORIES
+
+ROOT = Path(__file__).resolve().parents[1]
+IGNORE = shutil.ignore_patterns(".git", "build", "dist", "*.egg-info", "__pycache__", ".*_cache", ".hypothesis",
+                                ".benchmarks", "out", "runs")
+
+SCRIPT = r"""
+import contextlib, io, json, runpy, sys
+import midas_loss
+from midas_loss.adapters import patching
+
+def run(argv, module=False):
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        if module:  # python -m midas_loss.adapters ...
+            sys.argv = ["midas_loss.adapters", *argv]
+            try:
+                runpy.run_module("midas_loss.adapters", run_name="__main__")
+                code = 0
+            except SystemExit as e:
+                code = e.code
+        else:
+            code = patching.main(argv)
+    return [code, out.getvalue(), err.getvalue()]
+
+result = {"file": midas_loss.__file__, "patch_dir": str(patching.patch_dir()), "runs": {}}
+for name, repo in json.loads(sys.argv[1]).items():
+    result["runs"][name] = [
+        run(["apply", name, repo], module=True),
+        run(["apply", name, repo, "--force"], module=True),
+        run(["status", name, repo]),
+        run(["revert", name, repo, "--force"]),
+        run(["status", name, repo]),
+    ]
+print(json.dumps(result))
+"""
+
+
+def _run(cmd: list[str], cwd: Path, env: dict[str, str] | None = None) -> subprocess.CompletedProcess[str]:
+    r = subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True, check=False)
+    assert r.returncode == 0, f"{' '.join(cmd)} failed:\n{r.stdout}\n{r.stderr}"
+    return r
+
+
+def _packages(names: list[str]) -> set[str]:
+    return {str(Path(n).parent).replace("/", ".") for n in names if n.endswith("/__init__.py")}
+
+
+def test_wheel_ships_the_patches_and_applies_them(tmp_path: Path) -> None:
+    for mod in ("pip", "venv", "setuptools"):
+        if importlib.util.find_spec(mod) is None:
+            pytest.skip(f"{mod} is not available, so the wheel cannot be built and installed here")
+    src, dist = tmp_path / "src", tmp_path / "dist"
+    shutil.copytree(ROOT, src, ignore=IGNORE)
+    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "MIDAS_ADAPTERS_DIR")}
+    env["PIP_DISABLE_PIP_VERSION_CHECK"] = "1"
+    _run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "--no-index", "-q",
+          "-w", str(dist), "."], src, env)
+    _run([sys.executable, "-c", f"from setuptools import build_meta; build_meta.build_sdist({str(dist)!r})"], src, env)
+    (wheel,) = dist.glob("*.whl")
+    (sdist,) = dist.glob("*.tar.gz")
+
+    shipped = {p.relative_to(ROOT / "adapters").as_posix(): p.read_bytes() for p in (ROOT / "adapters").glob("*/*.patch")}
+    assert set(shipped) == {f"{name}/0001-midas-loss.patch" for name in REPOSITORIES}
+    with zipfile.ZipFile(wheel) as zf:
+        names = zf.namelist()
+        assert {rel: zf.read(f"midas_loss/adapters/patches/{rel}") for rel in shipped} == shipped
+        assert not [n for n in names if n.startswith("adapters/")]  # only under the package
+    source = _packages([p.relative_to(ROOT).as_posix() for p in (ROOT / "midas_loss").rglob("__init__.py")])
+    assert _packages(names) == source  # the explicit package list of pyproject.toml names them all
+    with tarfile.open(sdist) as tf:
+        top = tf.getnames()[0].split("/")[0]
+        got = {rel: tf.extractfile(f"{top}/adapters/{rel}").read() for rel in shipped}  # type: ignore[union-attr]
+        tf.extractall(tmp_path / "sdist", **({"filter": "data"} if hasattr(tarfile, "data_filter") else {}))
+    assert got == shipped
+    # what pip does with the sdist: its wheel holds the patches too
+    _run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "--no-index", "-q",
+          "-w", str(tmp_path / "from_sdist"), "."], tmp_path / "sdist" / top, env)
+    (again,) = (tmp_path / "from_sdist").glob("*.whl")
+    with zipfile.ZipFile(again) as zf:
+        assert {rel: zf.read(f"midas_loss/adapters/patches/{rel}") for rel in shipped} == shipped
+        assert _packages(zf.namelist()) == source
+
+    venv = tmp_path / "venv"
+    _run([sys.executable, "-m", "venv", "--without-pip", "--system-site-packages", str(venv)], tmp_path, env)
+    python = venv / ("Scripts/python.exe" if os.name == "nt" else "bin/python")
+    # the venv sees the outer pip (and torch) through --system-site-packages
+    _run([str(python), "-m", "pip", "install", "--no-deps", "--no-index", "--ignore-installed", "-q", str(wheel)],
+         tmp_path, env)
+
+    repos = {
+        name: str(upstream_fake(tmp_path / "up" / name, ROOT / "adapters" / name / "0001-midas-loss.patch"))
+        for name in REPOSITORIES
+    }
+    before = {name: {p: p.read_bytes() for p in Path(repo).rglob("*.py")} for name, repo in repos.items()}
+    out = _run([str(python), "-c", SCRIPT, json.dumps(repos)], tmp_path, env).stdout
+    result = json.loads(out.splitlines()[-1])
+    site = venv.resolve()
+    assert Path(result["file"]).resolve().is_relative_to(site), result["file"]  # the wheel, not the checkout
+    assert Path(result["patch_dir"]).resolve() == Path(result["file"]).resolve().parent / "adapters" / "patches"
+    for name, repo in repos.items():
+        refused, applied, status, reverted, status_after = result["runs"][name]
+        assert refused[0] == 2 and "pinned commit" in refused[2]  # a fake checkout is at another commit
+        assert applied[0] == 0 and f"applied 1 patch file(s) to {repo}" in applied[1], applied
+        assert status == [0, "applied\n", ""]
+        assert reverted[0] == 0 and "reverted the" in reverted[1], reverted
+        assert status_after == [0, "not applied\n", ""]
+        assert {p: p.read_bytes() for p in Path(repo).rglob("*.py")} == before[name]
