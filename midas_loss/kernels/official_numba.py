@@ -30,15 +30,7 @@ import torch
 from torch import Tensor
 
 from ..core.slots import EMPTY_SLOT
-from .runtime import as_array, njit, numba_module, prange, run
-
-
-def typed_list(arrays: list[np.ndarray]):  # noqa: ANN201 - numba.typed.List
-    """``arrays`` as a numba typed list (one compiled signature whatever their number)."""
-    out = numba_module().typed.List()
-    for a in arrays:
-        out.append(a)
-    return out
+from .runtime import as_array, njit, prange, run, typed_list
 
 __all__ = ["official_target_numba"]
 

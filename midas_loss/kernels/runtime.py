@@ -46,6 +46,7 @@ __all__ = [
     "prange",  # noqa: F822 - resolved lazily by __getattr__
     "run",
     "scalar",
+    "typed_list",
     "use_numba",
 ]
 
@@ -155,3 +156,15 @@ def __getattr__(name: str) -> Any:
     if name == "prange":
         return _required_numba().prange
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def typed_list(arrays: list[np.ndarray]) -> Any:
+    """``arrays`` (one dtype, ndim and layout) as a numba typed list.
+
+    Kernels that take a variable number of member volumes receive them this way: one compiled
+    signature whatever their number, and no stacked copy.
+    """
+    out = numba_module().typed.List()
+    for a in arrays:
+        out.append(a)
+    return out

@@ -40,7 +40,7 @@ from torch import Tensor
 from ..core.slots import fill_empty
 from .cluster_numba import FIRST_SLOTS, _cluster_pixel, _write_slots
 from .modes_numba import _DE_BRUIJN_TABLE, BLOCK, _block_modes
-from .runtime import as_array, njit, prange, run, scalar
+from .runtime import as_array, njit, prange, run, scalar, typed_list
 
 __all__ = ["target_numba"]
 
@@ -50,7 +50,7 @@ def _target_kernel(
     xs, label, num_bins, eps, sigma, k, radius, min_pts, label_weight, label_scale, drop_noise, redo_above, out,
     counts, block, table,
 ):  # pragma: no cover - compiled (numba does not report coverage)
-    """Target of every pixel from the members ``xs`` (a tuple of M (B, D, H, W) volumes) and
+    """Target of every pixel from the members ``xs`` (a typed list of M (B, D, H, W) volumes) and
     the labels ``label`` (B, H, W), ``k`` modes at most per member and pixel.
 
     Writes the first ``out.shape[1]`` ranked clusters into ``out``, empty slots (0, 0, 1) after
@@ -195,7 +195,7 @@ def target_numba(
     """
     dt = members[0].dtype
     b_, d, h, w = members[0].shape
-    xs = tuple(as_array(m.contiguous()) for m in members)
+    xs = typed_list([as_array(m.contiguous()) for m in members])
     label = as_array(disp.to(dt).contiguous())
     # Per member and pixel at most D modes (every bin a peak, on a plateau).
     k = max_modes if max_modes is not None else d
