@@ -17,6 +17,7 @@ from official_table import release_functions
 
 from midas_loss.official import official_cluster_modes, official_find_modes
 
+
 def test_read_pass(benchmark, volume, size):
     benchmark(lambda: volume.sum(1))
 

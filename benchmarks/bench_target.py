@@ -11,6 +11,7 @@ from _volumes import SIZES, ensemble
 
 from midas_loss import cluster_modes, find_modes
 
+
 def test_read_pass(benchmark, volume, size):
     benchmark(lambda: volume.sum(1))
 

@@ -6,8 +6,21 @@ estimate disparity with :class:`DME`.
 
 from ._version import __version__
 from .clustering import cluster_modes
-from .estimators import DME, ArgmaxDisparity, SoftArgmin, argmax_disparity, dme, soft_argmin
-from .io import StereoTargetDataset, load_target, paired_random_crop, save_target, scale_target
+from .estimators import (
+    DME,
+    ArgmaxDisparity,
+    SoftArgmin,
+    argmax_disparity,
+    dme,
+    soft_argmin,
+)
+from .io import (
+    StereoTargetDataset,
+    load_target,
+    paired_random_crop,
+    save_target,
+    scale_target,
+)
 from .losses import (
     GWCNET_WEIGHTS,
     PCWNET_WEIGHTS,

@@ -44,7 +44,12 @@ from .core.masks import valid_disparity
 from .core.slots import EMPTY_SLOT, empty_params, pad_slots
 from .kernels import chunks
 from .kernels.runtime import Backend, use_numba
-from .kernels.scan import pack_order_key, running_max, running_min_reversed, unpack_order_index
+from .kernels.scan import (
+    pack_order_key,
+    running_max,
+    running_min_reversed,
+    unpack_order_index,
+)
 
 __all__ = ["cluster_modes"]
 

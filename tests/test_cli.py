@@ -7,8 +7,8 @@ from pathlib import Path
 import pytest
 
 from midas_loss import cli
-from midas_loss.cli.generate import target_kwargs
 from midas_loss._version import __version__
+from midas_loss.cli.generate import target_kwargs
 
 pytest.importorskip("PIL")
 from test_generate import generate_args, make_dataset, run_cli, write_ensemble

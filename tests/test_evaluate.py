@@ -16,13 +16,18 @@ from hypothesis import strategies as st
 from scipy.stats import rankdata
 from test_datasets import PAIRS, H, W, expected, fake_left, make_all, make_kitti
 
+from midas_loss.cli.evaluate import add_evaluate_parser, run_evaluate
 from midas_loss.datasets import DATASETS, KITTI2015, get_dataset
 from midas_loss.estimators import argmax_disparity, dme, soft_argmin
-from midas_loss.cli.evaluate import add_evaluate_parser, run_evaluate
 from midas_loss.offline.ensemble import load_models
 from midas_loss.offline.evaluate import PROTOCOL, evaluate
 from midas_loss.offline.inference import predict_disparity
-from midas_loss.offline.report import EvaluationReport, format_table, mean_rank, rank_with_ties
+from midas_loss.offline.report import (
+    EvaluationReport,
+    format_table,
+    mean_rank,
+    rank_with_ties,
+)
 
 # --------------------------------------------------------------------------- tiny models
 

@@ -108,7 +108,12 @@ def test_missing_pillow_names_the_extra(tmp_path, monkeypatch) -> None:
 
     import numpy as np
 
-    from midas_loss.io import read_disparity, read_image, read_kitti_disparity, write_kitti_disparity
+    from midas_loss.io import (
+        read_disparity,
+        read_image,
+        read_kitti_disparity,
+        write_kitti_disparity,
+    )
 
     monkeypatch.setitem(sys.modules, "PIL", None)  # "import PIL" now raises ImportError
     png = tmp_path / "x.png"

@@ -12,8 +12,8 @@ from _reference import algorithm1, find_modes_reference
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from midas_loss.kernels import chunks
 from midas_loss import count_modes, find_modes
+from midas_loss.kernels import chunks
 from midas_loss.kernels.runtime import HAVE_NUMBA
 
 RNG = np.random.default_rng(1234)

@@ -18,8 +18,8 @@ from typing import Any
 from ..core.checks import check_choice
 from ._base import REGIONS, EvalSample, Region, StereoBenchmark
 from .eth3d import ETH3D
-from .kitti import KITTI2012, KITTI2015
 from .halving import halve_block_mean, halve_disparity
+from .kitti import KITTI2012, KITTI2015
 from .middlebury import Middlebury, Resolution
 
 __all__ = [

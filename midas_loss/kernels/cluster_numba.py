@@ -10,14 +10,13 @@ array and sorted by mu (a counting sort into buckets of mu over [0, num_bins), t
 insertion sort within the buckets), then a few linear passes find the core points, the
 clusters, the border points' clusters and the sums. Rows of pixels (B * H) run in parallel;
 each row allocates its scratch once, copies the points of 32 pixels at a time into a contiguous
-block, and writes its output planes as whole rows. The per-pixel steps (:func:`_cluster_pixel`,
-:func:`_write_slots`) are shared with the fused target kernel (:mod:`.target_numba`).
+block, and writes its output planes as whole rows. The per-pixel steps (:func:`_label_and_cluster`,
+:func:`_store_pixel`, :func:`_store_row`) are shared with the fused kernel (:mod:`.target_numba`).
 
-When ``max_clusters`` is not given, the number of output slots K' is the largest cluster count
-of any pixel, known only after clustering: the first pass writes at most ``FIRST_SLOTS`` slots
-and every pixel's count, and only the pixels with more clusters than that are clustered again
-with all K' slots (a few dozen per 128 x 256 image for 9 members x 8 modes of noisy volumes,
-where K' is about 20), so the extra memory stays at ``FIRST_SLOTS`` slots plus the output.
+Without ``max_clusters``, K' (the largest cluster count of any pixel) is known only after
+clustering: the first pass writes ``FIRST_SLOTS`` slots and every pixel's count, then only the
+pixels with more clusters are clustered again with all K' slots (extra memory: ``FIRST_SLOTS``
+slots plus the output).
 """
 
 from __future__ import annotations
@@ -54,13 +53,9 @@ def _bucket(mu, scale, n_buckets):  # pragma: no cover - compiled
 
 @njit()
 def _sort_points(mu, bucket, n, start, n_buckets, s, sp):  # pragma: no cover - compiled
-    """Stable sort of ``mu[:n]`` into ``s``, with each sorted point's position in ``sp``.
-
-    ``bucket`` holds each point's :func:`_bucket` and ``start[c + 1]`` the size of bucket c.
-    A counting sort by bucket (stable, and the bucket is monotone in mu), then an insertion
-    sort that only reorders within buckets: about 3x faster than a plain insertion sort of 73
-    points.
-    """
+    """Stable sort of ``mu[:n]`` into ``s`` (each point's position in ``sp``): a counting sort
+    by :func:`_bucket` (``bucket``; ``start[c + 1]`` is bucket c's size; monotone in mu), then
+    an insertion sort within buckets."""
     for c in range(n_buckets):
         start[c + 1] += start[c]
     for i in range(n):
@@ -268,6 +263,44 @@ def _write_slots(res, x, k_out, nc, label_c, lab, order, cnt, tw, tmu, tb):  # p
             res[j, 2, x] = EMPTY_B
 
 
+@njit()
+def _label_and_cluster(
+    gw, gmu, gb, n, lab, label_weight, label_scale, num_bins, radius, min_pts, drop_noise, bucket,
+    start, s, sp, kind, cid, right, has_left, seed, cnt, tw, tmu, tb, key, order,
+):  # pragma: no cover - compiled
+    """Append the label point to a pixel's ``n`` member points, then :func:`_cluster_pixel`."""
+    gw[n] = label_weight  # the label point comes last
+    gmu[n] = lab
+    gb[n] = label_scale
+    return _cluster_pixel(
+        gw, gmu, gb, n + 1, num_bins, radius, min_pts, drop_noise, bucket, start, s, sp,
+        kind, cid, right, has_left, seed, cnt, tw, tmu, tb, key, order,
+    )
+
+
+@njit()
+def _store_pixel(
+    out, res, counts, b, y, x, k_out, nc, label_c, lab, order, cnt, tw, tmu, tb, redo_above
+):  # pragma: no cover - compiled
+    """Pixel ``x``'s slots into the row buffer ``res`` (first pass, with its count) or ``out``."""
+    if redo_above < 0:
+        counts[b, y, x] = nc
+    _write_slots(res, x, k_out, nc, label_c, lab, order, cnt, tw, tmu, tb)
+    if redo_above >= 0:
+        for j in range(k_out):
+            for ch in range(3):
+                out[b, j, ch, y, x] = res[j, ch, x]
+
+
+@njit()
+def _store_row(out, res, b, y, k_out, redo_above):  # pragma: no cover - compiled
+    """Row ``y``'s buffer into ``out`` on the first pass (whole rows: cheaper than pixels)."""
+    if redo_above < 0:
+        for j in range(k_out):
+            for ch in range(3):
+                out[b, j, ch, y, :] = res[j, ch, :]
+
+
 @njit(parallel=True)
 def _cluster_kernel(
     pts, label, num_bins, radius, min_pts, label_weight, label_scale, drop_noise, redo_above, out, counts
@@ -329,26 +362,12 @@ def _cluster_kernel(
                         gmu[n] = mk
                         gb[n] = blk[k, 2, j0]
                         n += 1
-                gw[n] = label_weight  # the label point comes last
-                gmu[n] = lab
-                gb[n] = label_scale
-                n += 1
-                nc, label_c = _cluster_pixel(
-                    gw, gmu, gb, n, num_bins, radius, min_pts, drop_noise, bucket, start, s, sp,
-                    kind, cid, right, has_left, seed, cnt, tw, tmu, tb, key, order,
+                nc, label_c = _label_and_cluster(
+                    gw, gmu, gb, n, lab, label_weight, label_scale, num_bins, radius, min_pts, drop_noise,
+                    bucket, start, s, sp, kind, cid, right, has_left, seed, cnt, tw, tmu, tb, key, order,
                 )
-            if redo_above < 0:
-                counts[b, y, x] = nc
-            _write_slots(res, x, k_out, nc, label_c, lab, order, cnt, tw, tmu, tb)
-            if redo_above >= 0:  # only some pixels: write them directly
-                for j in range(k_out):
-                    for ch in range(3):
-                        out[b, j, ch, y, x] = res[j, ch, x]
-        if redo_above < 0:
-            # Whole rows at once: cheaper than writing the K' * 3 output planes pixel by pixel.
-            for j in range(k_out):
-                for ch in range(3):
-                    out[b, j, ch, y, :] = res[j, ch, :]
+            _store_pixel(out, res, counts, b, y, x, k_out, nc, label_c, lab, order, cnt, tw, tmu, tb, redo_above)
+        _store_row(out, res, b, y, k_out, redo_above)
 
 
 def cluster_numba(

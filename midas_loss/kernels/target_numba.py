@@ -14,8 +14,8 @@ per-thread scratch only:
    pixel in extraction order (all of them when ``max_modes`` is None);
 2. per pixel, the modes with ``w > 0`` and a finite mu, member after member in extraction order,
    then the label point, are clustered and ranked by
-   :func:`~midas_loss.kernels.cluster_numba._cluster_pixel` and written by
-   :func:`~midas_loss.kernels.cluster_numba._write_slots` (the code of the clustering kernel:
+   :func:`~midas_loss.kernels.cluster_numba._label_and_cluster` and written by
+   :func:`~midas_loss.kernels.cluster_numba._store_pixel` (the code of the clustering kernel:
    the same sort, DBSCAN rules, sums, ranking and label cluster centred on the label).
 
 The points reach the clustering in the same order and with the same values as when the two
@@ -38,7 +38,7 @@ import torch
 from torch import Tensor
 
 from ..core.slots import fill_empty
-from .cluster_numba import FIRST_SLOTS, _cluster_pixel, _write_slots
+from .cluster_numba import FIRST_SLOTS, _label_and_cluster, _store_pixel, _store_row
 from .modes_numba import _DE_BRUIJN_TABLE, BLOCK, _block_modes
 from .runtime import as_array, njit, prange, run, scalar, typed_list
 
@@ -144,26 +144,12 @@ def _target_kernel(
                                 gmu[n] = mk
                                 gb[n] = modes[m, i, 2, j]
                                 n += 1
-                    gw[n] = label_weight  # the label point comes last
-                    gmu[n] = lab
-                    gb[n] = label_scale
-                    n += 1
-                    nc, label_c = _cluster_pixel(
-                        gw, gmu, gb, n, num_bins, radius, min_pts, drop_noise, bucket, start, s, sp,
-                        kind, cid, right, has_left, seed, cnt, tw, tmu, tb, key, order,
+                    nc, label_c = _label_and_cluster(
+                        gw, gmu, gb, n, lab, label_weight, label_scale, num_bins, radius, min_pts, drop_noise,
+                        bucket, start, s, sp, kind, cid, right, has_left, seed, cnt, tw, tmu, tb, key, order,
                     )
-                if redo_above < 0:
-                    counts[b, y, x] = nc
-                _write_slots(res, x, k_out, nc, label_c, lab, order, cnt, tw, tmu, tb)
-                if redo_above >= 0:  # only some pixels: write them directly
-                    for jj in range(k_out):
-                        for ch in range(3):
-                            out[b, jj, ch, y, x] = res[jj, ch, x]
-        if redo_above < 0:
-            # Whole rows at once: cheaper than writing the K' * 3 output planes pixel by pixel.
-            for jj in range(k_out):
-                for ch in range(3):
-                    out[b, jj, ch, y, :] = res[jj, ch, :]
+                _store_pixel(out, res, counts, b, y, x, k_out, nc, label_c, lab, order, cnt, tw, tmu, tb, redo_above)
+        _store_row(out, res, b, y, k_out, redo_above)
 
 
 def target_numba(

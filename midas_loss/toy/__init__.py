@@ -18,8 +18,6 @@ The core library never imports this package; scikit-image is imported only when 
 the Motorcycle pair is first needed.
 """
 
-from .motorcycle import StereoPair, halve_stereo_pair, load_motorcycle
-from .net import TinyStereoNet
 from .geometry import (
     Photometric,
     Plane,
@@ -30,6 +28,8 @@ from .geometry import (
     SurfaceTexture,
     ToyPair,
 )
+from .motorcycle import StereoPair, halve_stereo_pair, load_motorcycle
+from .net import TinyStereoNet
 from .rendering import render_scene
 from .sampling import make_pair, sample_scene
 from .scenes import ToyStereoDataset, write_toy_dataset

@@ -9,7 +9,6 @@ import math
 
 import numpy as np
 
-from .rendering import render_scene
 from .geometry import (
     Photometric,
     Plane,
@@ -20,6 +19,7 @@ from .geometry import (
     SurfaceTexture,
     ToyPair,
 )
+from .rendering import render_scene
 from .textures import load_texture
 
 __all__ = ["make_pair", "sample_scene"]

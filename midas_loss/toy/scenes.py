@@ -16,8 +16,8 @@ from torch.utils.data import Dataset
 
 from ..core.checks import check_number
 from ..core.progress import Progress
-from .sampling import make_pair
 from .geometry import SceneConfig, ToyPair
+from .sampling import make_pair
 
 __all__ = ["ToyStereoDataset", "write_toy_dataset"]
 
