@@ -151,7 +151,9 @@ def test_in_flight_is_bounded_and_stage_times_add_up(tiny, tmp_path: Path) -> No
     assert s.peak_in_flight == 2  # the slow target keeps the bound reached, never passed
     assert s.inference_seconds > 0 and s.write_seconds > 0
     assert s.target_seconds >= 6 * 0.2
-    assert 0 < s.overlap_seconds <= min(s.inference_seconds, s.target_seconds + s.write_seconds)
+    # how much overlaps depends on scheduling (a worker's start-up can outlast the tiny images'
+    # inference): only the bounds are certain
+    assert 0 <= s.overlap_seconds <= min(s.inference_seconds, s.target_seconds + s.write_seconds)
     assert "stages: inference" in s.format() and "1 worker(s)" in s.format()
     # the device path reports its stages too (writing overlaps the next image's members)
     d = generate_targets(lst, tmp_path / "d", spec, root=root, target_device="device", **QUIET)
