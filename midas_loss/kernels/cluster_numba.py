@@ -211,7 +211,7 @@ def _dbscan_clusters(
     return nc, label_c
 
 
-@njit()
+@njit(inline="always")
 def _cluster_pixel(
     gw, gmu, gb, n, num_bins, radius, min_pts, drop_noise, bucket, start, s, sp,
     kind, cid, right, has_left, seed, cnt, tw, tmu, tb, key, order,
@@ -247,7 +247,7 @@ def _cluster_pixel(
     return nc, label_c
 
 
-@njit()
+@njit(inline="always")
 def _write_slots(res, x, k_out, nc, label_c, lab, order, cnt, tw, tmu, tb):  # pragma: no cover
     """Pixel ``x``'s first ``k_out`` ranked cluster means into ``res[:, :, x]`` (label cluster
     centred on the label), empty slots (0, 0, 1) after the ``nc`` clusters."""
@@ -263,7 +263,7 @@ def _write_slots(res, x, k_out, nc, label_c, lab, order, cnt, tw, tmu, tb):  # p
             res[j, 2, x] = EMPTY_B
 
 
-@njit()
+@njit(inline="always")
 def _label_and_cluster(
     gw, gmu, gb, n, lab, label_weight, label_scale, num_bins, radius, min_pts, drop_noise, bucket,
     start, s, sp, kind, cid, right, has_left, seed, cnt, tw, tmu, tb, key, order,
@@ -278,7 +278,7 @@ def _label_and_cluster(
     )
 
 
-@njit()
+@njit(inline="always")
 def _store_pixel(
     out, res, counts, b, y, x, k_out, nc, label_c, lab, order, cnt, tw, tmu, tb, redo_above
 ):  # pragma: no cover - compiled
@@ -292,7 +292,7 @@ def _store_pixel(
                 out[b, j, ch, y, x] = res[j, ch, x]
 
 
-@njit()
+@njit(inline="always")
 def _store_row(out, res, b, y, k_out, redo_above):  # pragma: no cover - compiled
     """Row ``y``'s buffer into ``out`` on the first pass (whole rows: cheaper than pixels)."""
     if redo_above < 0:

@@ -66,7 +66,7 @@ for _i in range(64):
     _DE_BRUIJN_TABLE[((_DE_BRUIJN << _i) % (1 << 64)) >> 58] = _i
 
 
-@njit()
+@njit(inline="always")
 def _block_modes(
     x, b, h, w0, cols, nj, eps, sigma, k, buf, lmap, rmap, bits, start, lo, hi, key, order, res, kept, table
 ):  # pragma: no cover - compiled
