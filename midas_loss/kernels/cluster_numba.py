@@ -5,12 +5,10 @@ same neighbourhood tests in the compute dtype, the same stable order of the poin
 point index), the cluster sums accumulated in sorted-point order as ``scatter_add`` does, and the
 clusters ranked by their total weight rounded to float32 (ties: the cluster lying lower in mu).
 
-Per pixel the valid points (~73 for 9 members x 8 modes) are gathered into a small scratch
-array and sorted by mu (a counting sort into buckets of mu over [0, num_bins), then an
-insertion sort within the buckets), then a few linear passes find the core points, the
-clusters, the border points' clusters and the sums. Rows of pixels (B * H) run in parallel;
-each row allocates its scratch once, copies the points of 32 pixels at a time into a contiguous
-block, and writes its output planes as whole rows. The per-pixel steps (:func:`_label_and_cluster`,
+Per pixel the valid points are gathered into scratch and sorted by mu (counting sort into
+buckets, then insertion sort within them); linear passes find the core points, clusters,
+border points and sums. Rows (B * H) run in parallel, each with its own scratch, copying the
+points of 32 pixels at a time into a contiguous block and writing whole output rows. The per-pixel steps (:func:`_label_and_cluster`,
 :func:`_store_pixel`, :func:`_store_row`) are shared with the fused kernel (:mod:`.target_numba`).
 
 Without ``max_clusters``, K' (the largest cluster count of any pixel) is known only after
@@ -33,11 +31,8 @@ __all__ = ["EMPTY_B", "EMPTY_MU", "EMPTY_W", "FIRST_SLOTS", "GATHER_BLOCK", "clu
 #: (w, mu, b) of an empty slot, as module-level constants the compiled kernel can read.
 EMPTY_W, EMPTY_MU, EMPTY_B = EMPTY_SLOT
 
-#: Slots written by the first pass when ``max_clusters`` is None (see the module docstring).
-FIRST_SLOTS = 16
-
-#: Pixels whose points are copied together into a contiguous scratch block (compiled in).
-GATHER_BLOCK = 32
+#: Slots of the first pass without ``max_clusters``; pixels copied together into scratch.
+FIRST_SLOTS, GATHER_BLOCK = 16, 32
 
 
 @njit()
@@ -264,6 +259,12 @@ def _write_slots(res, x, k_out, nc, label_c, lab, order, cnt, tw, tmu, tb):  # p
 
 
 @njit(inline="always")
+def _label_ok(lab, num_bins):  # pragma: no cover - compiled
+    """:func:`midas_loss.core.masks.valid_disparity` with ``allow_zero=True``, for one label."""
+    return np.isfinite(lab) and lab >= 0 and lab < num_bins
+
+
+@njit(inline="always")
 def _label_and_cluster(
     gw, gmu, gb, n, lab, label_weight, label_scale, num_bins, radius, min_pts, drop_noise, bucket,
     start, s, sp, kind, cid, right, has_left, seed, cnt, tw, tmu, tb, key, order,
@@ -352,7 +353,7 @@ def _cluster_kernel(
             lab = label[b, y, x]
             nc = 0
             label_c = 0
-            if np.isfinite(lab) and lab >= 0 and lab < num_bins:
+            if _label_ok(lab, num_bins):
                 n = 0
                 for k in range(n_pts):
                     wk = blk[k, 0, j0]

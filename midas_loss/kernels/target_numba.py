@@ -38,7 +38,13 @@ import torch
 from torch import Tensor
 
 from ..core.slots import fill_empty
-from .cluster_numba import FIRST_SLOTS, _label_and_cluster, _store_pixel, _store_row
+from .cluster_numba import (
+    FIRST_SLOTS,
+    _label_and_cluster,
+    _label_ok,
+    _store_pixel,
+    _store_row,
+)
 from .modes_numba import _DE_BRUIJN_TABLE, BLOCK, _block_modes
 from .runtime import as_array, njit, prange, run, scalar, typed_list
 
@@ -121,7 +127,7 @@ def _target_kernel(
             any_label = False
             for j in range(nj):
                 lab = label[b, y, w0 + j if cols[0] < 0 else cols[j]]
-                any_label |= np.isfinite(lab) and lab >= 0 and lab < num_bins
+                any_label |= _label_ok(lab, num_bins)
             if any_label:  # no label in the block: no target, no modes needed
                 for m in range(n_members):
                     _block_modes(
@@ -133,7 +139,7 @@ def _target_kernel(
                 lab = label[b, y, x]
                 nc = 0
                 label_c = 0
-                if np.isfinite(lab) and lab >= 0 and lab < num_bins:
+                if _label_ok(lab, num_bins):
                     n = 0
                     for m in range(n_members):
                         for i in range(kept[m, j]):
