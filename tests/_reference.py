@@ -54,6 +54,15 @@ def find_modes_reference(vol: np.ndarray, eps: float = 1e-3, sigma: float = 1e-3
     return out
 
 
+def gap_at_radius(mus: list[float], radius: float, tol: float = 1e-6) -> bool:
+    """Whether two of the points ``mus`` lie ``radius`` apart up to ``tol``: whether they are
+    neighbours is then decided by the last bits of their mu, which the implementations
+    compute in different orders (a one-bin mode's mu is ``p * d / p`` here, a difference of
+    prefix sums in the torch code), so the references cannot say which clustering is right."""
+    s = sorted(mus)
+    return any(abs(abs(b - a) - radius) <= tol for i, a in enumerate(s) for b in s[i + 1 :])
+
+
 def cluster_reference(
     points: list[tuple[float, float, float]],
     label: float,

@@ -1,6 +1,11 @@
 import os
+import random
 import sys
+import zlib
 
+import numpy as np
+import pytest
+import torch
 from hypothesis import settings
 
 # tests/_reference.py is imported by name from the tests.
@@ -12,3 +17,64 @@ sys.path.insert(0, os.path.dirname(__file__))
 settings.register_profile("ci", derandomize=True, print_blob=True)
 settings.register_profile("explore", max_examples=200, print_blob=True)
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
+
+
+@pytest.fixture(autouse=True)
+def _seeded(request: pytest.FixtureRequest) -> None:
+    """Every test starts from random state fixed by its own name: torch's and Python's global
+    generators, and a test module's ``RNG`` (a numpy Generator) when it has one. A test's inputs
+    then do not depend on which tests ran before it in the same process (pytest-xdist shares
+    the tests out among processes in no fixed order)."""
+    seed = zlib.crc32(request.node.nodeid.encode())
+    torch.manual_seed(seed)
+    random.seed(seed)
+    module = request.module
+    if isinstance(getattr(module, "RNG", None), np.random.Generator):
+        module.RNG = np.random.default_rng(seed)
+
+
+def _compile_share(worker: str, count: int, run_id: str) -> None:
+    """Under pytest-xdist, compile a share of the numba kernels in each worker, then wait for
+    the other workers' shares and load them all from numba's on-disk cache.
+
+    Compiling is most of a fresh checkout's test time (about a minute for every kernel and
+    dtype); left to the tests, each worker would compile every kernel itself. Worker 0 compiles
+    the fused paper target (the most expensive), the others share the rest. Each worker marks
+    its share done in a folder named for the run, and waits (at most ten minutes) for all marks
+    before its first test, so that no worker compiles what another one is compiling.
+    """
+    import tempfile
+    import time
+
+    from midas_loss.kernels.compile import KERNELS, compile_kernels
+
+    index = int(worker.removeprefix("gw"))
+    rest = KERNELS[1:]
+    if count == 1:
+        mine: tuple[str, ...] = KERNELS
+    elif index == 0:
+        mine = KERNELS[:1]
+    else:
+        mine = rest[index - 1 :: count - 1]
+    compile_kernels(mine)
+    marks = os.path.join(tempfile.gettempdir(), f"midas-loss-compile-{run_id}")
+    os.makedirs(marks, exist_ok=True)
+    open(os.path.join(marks, worker), "w").close()
+    deadline = time.monotonic() + 600
+    while len(os.listdir(marks)) < count and time.monotonic() < deadline:
+        time.sleep(0.2)
+    compile_kernels()  # loads the other shares from the cache
+
+
+def pytest_sessionstart(session: object) -> None:
+    worker = os.environ.get("PYTEST_XDIST_WORKER")
+    if worker is None:
+        return  # one process: kernels compile on first use
+    from midas_loss.kernels.runtime import HAVE_NUMBA, numba_module
+
+    if HAVE_NUMBA and numba_module() is not None:
+        _compile_share(
+            worker,
+            int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1")),
+            os.environ.get("PYTEST_XDIST_TESTRUNUID", "run"),
+        )

@@ -3,14 +3,15 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
+import io
 import itertools
 import json
 import math
 import os
 import re
 import runpy
-import subprocess
 import sys
 from pathlib import Path
 
@@ -30,14 +31,26 @@ REPO = Path(__file__).resolve().parents[1]
 EXAMPLES = REPO / "examples"
 
 
-def run_example(args: list[str], cwd: Path, timeout: float = 240) -> str:
-    env = dict(os.environ, OMP_NUM_THREADS="1", CUDA_VISIBLE_DEVICES="", MPLBACKEND="Agg")
-    env["PYTHONPATH"] = str(REPO) + os.pathsep + env.get("PYTHONPATH", "")
-    proc = subprocess.run(
-        [sys.executable, *args], cwd=cwd, env=env, capture_output=True, text=True, timeout=timeout
-    )
-    assert proc.returncode == 0, f"{args} failed:\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}"
-    return proc.stdout
+def run_example(args: list[str], cwd: Path) -> str:
+    """Run an example script as ``python SCRIPT ARGS`` would (``__name__ == "__main__"``,
+    ``sys.argv``, working folder ``cwd``), in this process on one thread (imports are paid
+    once per test process); returns what it printed."""
+    old_argv, old_cwd, threads = sys.argv, os.getcwd(), torch.get_num_threads()
+    out = io.StringIO()
+    sys.argv = [str(a) for a in args]
+    os.chdir(cwd)
+    torch.set_num_threads(1)
+    try:
+        with contextlib.redirect_stdout(out):
+            try:
+                runpy.run_path(args[0], run_name="__main__")
+            except SystemExit as exc:
+                assert exc.code in (None, 0), f"{args} exited with {exc.code}:\n{out.getvalue()[-3000:]}"
+    finally:
+        sys.argv = old_argv
+        os.chdir(old_cwd)
+        torch.set_num_threads(threads)
+    return out.getvalue()
 
 
 # ------------------------------------------------------------------------------ examples
@@ -172,7 +185,7 @@ def _check_cached_targets(out_dir: Path) -> None:
     assert [Path(c).name for c in checkpoints] == ["member_gwc-s0.pt", "member_concat-s0.pt"]
     members = T.load_members(checkpoints)
     threads = torch.get_num_threads()
-    torch.set_num_threads(1)  # as the generate subprocess
+    torch.set_num_threads(1)  # as the generate command (cfg.threads)
     try:
         with torch.no_grad():
             pairs = [

@@ -16,6 +16,7 @@ import torch.nn.functional as F
 pytest.importorskip("PIL")
 from PIL import Image
 
+from midas_loss.cli import main as cli_main
 from midas_loss.io import (
     CacheFileError,
     image_to_tensor,
@@ -204,15 +205,15 @@ def reference(data: tuple[Path, Path, str], tmp_path_factory: pytest.TempPathFac
     return out
 
 
-def test_cli_run_matches_direct_midas_target(data, tmp_path: Path) -> None:
+def test_cli_run_matches_direct_midas_target(data, tmp_path: Path, capsys) -> None:
     root, lst, spec = data
     out = tmp_path / "cache"
-    r = run_cli(
-        generate_args(lst, root, out, spec, "--workers", "0", "--no-progress")
-    )
-    assert r.returncode == 0, r.stderr
-    assert "12 done, 0 skipped, 0 failed" in r.stderr
-    assert "disk estimate" in r.stderr and "modes per valid pixel" in r.stderr
+    with one_thread():
+        rc = cli_main(generate_args(lst, root, out, spec, "--workers", "0", "--no-progress"))
+    err = capsys.readouterr().err
+    assert rc == 0, err
+    assert "12 done, 0 skipped, 0 failed" in err
+    assert "disk estimate" in err and "modes per valid pixel" in err
     files = cache_files(out)
     assert [f.relative_to(out).as_posix() for f in files] == sorted(
         f"disparity/scene{i % 3}/{i:04d}.npz" for i in range(N_PAIRS)
@@ -292,16 +293,17 @@ def test_misaligned_padding_would_be_caught(data) -> None:
 def test_resume_after_killed_run(data, reference: Path, tmp_path: Path) -> None:
     root, lst, spec = data
     out = tmp_path / "cache"
-    base = generate_args(lst, root, out, spec, "--workers", "0", "--no-progress")
-    r = run_cli(base, {"MIDAS_TEST_DIE_AFTER": "6"})  # killed while generating the 6th image
+    # In order (no target workers): each image is written before the next one is read.
+    base = generate_args(lst, root, out, spec, "--workers", "0", "--no-progress", "--target-device", "device")
+    r = run_cli(base, {"MIDAS_TEST_DIE_AFTER": "20"})  # killed at the 20th member call (10th image)
     assert r.returncode == 17, r.stderr
     partial = [f for f in cache_files(out) if f.suffix == ".npz"]
     assert 0 < len(partial) < N_PAIRS
     for f in partial:  # whatever exists is complete
         load_target(f)
-    r = run_cli(base)
-    assert r.returncode == 0, r.stderr
-    assert f"{N_PAIRS - len(partial)} done, {len(partial)} skipped, 0 failed" in r.stderr
+    with one_thread():  # resumed (in this process: what matters is what the killed run left)
+        s = generate_targets(lst, out, spec, root=root, progress=False, log=lambda m: None)
+    assert (s.done, s.skipped, s.failed) == (N_PAIRS - len(partial), len(partial), [])
     files = cache_files(out)
     ref = cache_files(reference)
     assert [f.relative_to(out) for f in files] == [

@@ -1,7 +1,8 @@
 """Compute back-ends (internal API).
 
-- :mod:`.runtime`: the optional numba runtime (lazy import, threading layer, lock, backend
-  choice) and the decorators of the kernel modules.
+- :mod:`.runtime`: the optional numba runtime (lazy import, backend choice, the row kernels'
+  threads) and the decorators of the kernel modules; :mod:`.compile`: compiling them ahead of
+  use.
 - :mod:`.modes_numba`, :mod:`.cluster_numba`: compiled CPU kernels of Algorithm 1 and clustering.
 - :mod:`.scan`, :mod:`.chunks`: running max/min scans, packed sort keys, and chunking (with
   every memory budget) of the vectorized torch code.

@@ -24,7 +24,7 @@ import torch
 from torch import Tensor
 
 from ..core.slots import EMPTY_SLOT, fill_empty
-from .runtime import as_array, njit, prange, run, scalar
+from .runtime import as_array, njit, run, scalar
 
 __all__ = ["EMPTY_B", "EMPTY_MU", "EMPTY_W", "FIRST_SLOTS", "GATHER_BLOCK", "cluster_numba"]
 
@@ -302,9 +302,9 @@ def _store_row(out, res, b, y, k_out, redo_above):  # pragma: no cover - compile
                 out[b, j, ch, y, :] = res[j, ch, :]
 
 
-@njit(parallel=True)
+@njit()
 def _cluster_kernel(
-    pts, label, num_bins, radius, min_pts, label_weight, label_scale, drop_noise, redo_above, out, counts
+    first, step, pts, label, num_bins, radius, min_pts, label_weight, label_scale, drop_noise, redo_above, out, counts
 ):  # pragma: no cover - compiled (numba does not report coverage)
     """Cluster every pixel of ``pts`` (B, N, 3, H, W) with labels ``label`` (B, H, W).
 
@@ -315,7 +315,7 @@ def _cluster_kernel(
     n_batch, n_pts, _, height, width = pts.shape
     k_out = out.shape[1]
     p = n_pts + 1
-    for row in prange(n_batch * height):
+    for row in range(first, n_batch * height, step):
         b = row // height
         y = row - b * height
         gw = np.empty(p, dtype=pts.dtype)  # the pixel's valid points in point order
@@ -405,7 +405,7 @@ def cluster_numba(
         scalar(num_bins, dt), scalar(radius, dt), int(min_pts), scalar(label_weight, dt), scalar(label_scale, dt),
         bool(drop_noise),
     )
-    run(_cluster_kernel, pts_a, label_a, *scalars, -1, as_array(out), counts)
+    run(_cluster_kernel, b_ * h, pts_a, label_a, *scalars, -1, as_array(out), counts)
     if max_clusters is not None:
         return out
     k_out = int(counts.max()) if counts.size else 0
@@ -416,5 +416,5 @@ def cluster_numba(
     full[:, :slots] = out
     del out
     fill_empty(full[:, slots:], dim=2)
-    run(_cluster_kernel, pts_a, label_a, *scalars, slots, as_array(full), counts)
+    run(_cluster_kernel, b_ * h, pts_a, label_a, *scalars, slots, as_array(full), counts)
     return full

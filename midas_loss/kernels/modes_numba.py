@@ -26,7 +26,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .runtime import as_array, njit, prange, run, scalar
+from .runtime import as_array, njit, run, scalar
 
 __all__ = ["count_modes_numba", "find_modes_numba"]
 
@@ -38,11 +38,11 @@ def _is_peak(before, value, after, eps, sigma):  # pragma: no cover - compiled
     return (value > eps) & (not (before - value > sigma)) & (not (after - value > sigma))
 
 
-@njit(parallel=True)
-def _count_kernel(x, eps, sigma, counts):  # pragma: no cover - compiled
+@njit()
+def _count_kernel(first, step, x, eps, sigma, counts):  # pragma: no cover - compiled
     nb, nd, nh, nw = x.shape
     pad = np.full(1, -np.inf, x.dtype)[0]  # in x's dtype: the edge tests stay in that dtype
-    for row in prange(nb * nh):
+    for row in range(first, nb * nh, step):
         b = row // nh
         h = row - b * nh
         for w in range(nw):
@@ -181,11 +181,11 @@ def _block_modes(
             res[s, 2, j] = s2 / s0
 
 
-@njit(parallel=True)
-def _modes_kernel(x, eps, sigma, k, out, block, table):  # pragma: no cover - compiled
+@njit()
+def _modes_kernel(first, step, x, eps, sigma, k, out, block, table):  # pragma: no cover - compiled
     nb, nd, nh, nw = x.shape
     nq = (nd + 63) // 64
-    for row in prange(nb * nh):
+    for row in range(first, nb * nh, step):
         b = row // nh
         h = row - b * nh
         buf = np.empty((nd + 2, block), x.dtype)
@@ -222,7 +222,7 @@ def count_modes_numba(prob: Tensor, eps: float, sigma: float) -> Tensor:
     b, _, h, w = prob.shape
     counts = np.empty((b, h, w), dtype=np.int64)
     if counts.size:
-        run(_count_kernel, as_array(prob), scalar(eps, prob.dtype), scalar(sigma, prob.dtype), counts)
+        run(_count_kernel, b * h, as_array(prob.contiguous()), scalar(eps, prob.dtype), scalar(sigma, prob.dtype), counts)
     return torch.from_numpy(counts)
 
 
@@ -230,7 +230,7 @@ def find_modes_numba(prob: Tensor, eps: float, sigma: float, max_modes: int | No
     """Modes (B, K, 3, H, W) of a float32/float64 CPU volume; K = ``max_modes`` or the largest
     count over pixels."""
     b, _, h, w = prob.shape
-    x = as_array(prob)
+    x = as_array(prob.contiguous())
     e, s = scalar(eps, prob.dtype), scalar(sigma, prob.dtype)
     if max_modes is None:
         counts = count_modes_numba(prob, eps, sigma)
@@ -239,5 +239,5 @@ def find_modes_numba(prob: Tensor, eps: float, sigma: float, max_modes: int | No
         k = max_modes
     out = np.empty((b, k, 3, h, w), dtype=x.dtype)
     if out.size:
-        run(_modes_kernel, x, e, s, k, out, BLOCK, _DE_BRUIJN_TABLE)
+        run(_modes_kernel, b * h, x, e, s, k, out, BLOCK, _DE_BRUIJN_TABLE)
     return torch.from_numpy(out)

@@ -30,7 +30,7 @@ import torch
 from torch import Tensor
 
 from ..core.slots import EMPTY_SLOT
-from .runtime import as_array, njit, prange, run, typed_list
+from .runtime import as_array, njit, run, typed_list
 
 __all__ = ["official_target_numba"]
 
@@ -248,14 +248,14 @@ def _cluster_pixel(pw, pmu, pb, npts, label, c, min_pts, rounds, lp, sw, smu, sb
         res[r, 2] = one
 
 
-@njit(parallel=True)
-def _official_kernel(xs, disp, c, bins, split_rounds, cluster_rounds, min_pts, lp, out):  # pragma: no cover - compiled
+@njit()
+def _official_kernel(first, step, xs, disp, c, bins, split_rounds, cluster_rounds, min_pts, lp, out):  # pragma: no cover - compiled
     nm = len(xs)
     x = xs[0]
     nb, nd, nh, nw = x.shape
     num = nm * split_rounds
     npts = num + 1
-    for row in prange(nb * nh):
+    for row in range(first, nb * nh, step):
         bi = row // nh
         h = row - bi * nh
         buf = np.empty((nw, nd), x.dtype)
@@ -357,7 +357,7 @@ def official_target_numba(
     )
     bins = np.arange(nd, dtype=np_dtype)
     run(
-        _official_kernel, xs, lab, consts, bins, int(split_rounds), int(cluster_rounds),
+        _official_kernel, nb * nh, xs, lab, consts, bins, int(split_rounds), int(cluster_rounds),
         int(min_pts), int(sum_level_power), as_array(out),
     )
     return out

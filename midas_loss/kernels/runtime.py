@@ -7,24 +7,22 @@ when `numba <https://numba.pydata.org>`_ is installed (``pip install "midas-loss
 ``backend="auto"`` uses it for float32/float64 CPU tensors. Both backends are tested against
 the same per-pixel references and against each other.
 
-Kernels are compiled on first use (a few seconds, then cached on disk next to this package)
-and run over rows of pixels with numba's ``prange``, on at most ``torch.get_num_threads()``
-threads. Fork-safe threading layers are preferred (``tbb``, then ``workqueue``, then ``omp``;
-``NUMBA_THREADING_LAYER`` / ``NUMBA_THREADING_LAYER_PRIORITY`` override), and calls are
-serialised by a lock, since the ``workqueue`` layer does not allow two parallel kernels at
-once.
+Kernels are compiled on first use (then cached on disk next to this package;
+:func:`midas_loss.kernels.compile_kernels` compiles them ahead of time). Each kernel is a serial
+loop over rows of pixels, ``kernel(first, step, ...)`` handling rows ``first, first + step,
+...``; :func:`run` calls it from at most ``torch.get_num_threads()`` Python threads with the
+GIL released (``nogil``). numba's own parallel back-end (``prange``) is not used: it compiled
+about twice as slowly, and its threading layers are not all fork-safe or reentrant, whereas
+plain threads are both.
 
 Importing this module does not import numba (``import midas_loss`` stays light): :func:`njit`
-and the module attribute ``prange`` (resolved on first access, so a kernel module's
-``from .runtime import njit, prange`` binds numba's own ``prange`` as the module-level name
-numba needs) import it when a kernel module is loaded, which happens only after
-:func:`use_numba` has chosen a kernel.
+imports it when a kernel module is loaded, which happens only after :func:`use_numba` has
+chosen a kernel.
 """
 
 from __future__ import annotations
 
 import importlib.util
-import os
 import threading
 from collections.abc import Callable
 from typing import Any, Literal
@@ -43,7 +41,6 @@ __all__ = [
     "as_array",
     "njit",
     "numba_module",
-    "prange",  # noqa: F822 - resolved lazily by __getattr__
     "run",
     "scalar",
     "typed_list",
@@ -56,7 +53,6 @@ BACKENDS: tuple[str, ...] = ("auto", "torch", "numba")
 #: Whether numba is installed (found without importing it: ``import midas_loss`` stays light).
 HAVE_NUMBA = importlib.util.find_spec("numba") is not None
 
-_LOCK = threading.Lock()
 _LOADED: dict[str, Any] = {}
 
 #: dtypes the compiled kernels take (half precision goes through the torch code).
@@ -64,7 +60,7 @@ KERNEL_DTYPES = (torch.float32, torch.float64)
 
 
 def numba_module() -> Any:
-    """numba, imported and configured on first use; ``None`` if it is missing or broken (the
+    """numba, imported on first use; ``None`` if it is missing or broken (the
     import error is kept for the message of ``backend="numba"``)."""
     if "module" not in _LOADED:
         try:
@@ -72,13 +68,6 @@ def numba_module() -> Any:
         except Exception as exc:  # pragma: no cover - depends on the environment
             _LOADED["module"], _LOADED["error"] = None, exc
         else:
-            if not any(k in os.environ for k in ("NUMBA_THREADING_LAYER", "NUMBA_THREADING_LAYER_PRIORITY")):
-                # Prefer fork-safe threading layers: after a parallel kernel ran on GNU OpenMP,
-                # a forked child (a DataLoader worker, multiprocessing) that runs one is killed
-                # by numba. The lock in :func:`run` makes the thread-unsafe workqueue layer safe
-                # here. Takes effect only if no parallel numba code has run in this process yet;
-                # the environment variables override it.
-                numba.config.THREADING_LAYER_PRIORITY = ["tbb", "workqueue", "omp"]
             _LOADED["module"] = numba
     return _LOADED["module"]
 
@@ -123,18 +112,31 @@ def scalar(value: float, dtype: torch.dtype) -> Any:
     return np.float32(value) if dtype == torch.float32 else np.float64(value)
 
 
-def run(kernel: Callable[..., Any], *args: Any) -> Any:
-    """Call a parallel kernel on at most ``torch.get_num_threads()`` threads, one call at a
-    time."""
-    numba = numba_module()
-    with _LOCK:
-        threads = max(1, min(torch.get_num_threads(), numba.config.NUMBA_NUM_THREADS))
-        previous = numba.get_num_threads()
-        numba.set_num_threads(threads)
+def run(kernel: Callable[..., Any], rows: int, *args: Any) -> None:
+    """Call the row kernel ``kernel(first, step, *args)`` over ``rows`` rows on
+    ``T = min(torch.get_num_threads(), rows)`` threads: thread ``t`` handles rows ``t, t + T,
+    ...`` (interleaved, so that costly regions of an image are shared out). The calling thread
+    is one of them; the first exception raised in any thread is raised here."""
+    threads = max(1, min(torch.get_num_threads(), rows))
+    if threads == 1:
+        kernel(0, 1, *args)
+        return
+    errors: list[BaseException] = []
+
+    def work(first: int) -> None:
         try:
-            return kernel(*args)
-        finally:
-            numba.set_num_threads(previous)
+            kernel(first, threads, *args)
+        except BaseException as exc:  # re-raised in the calling thread
+            errors.append(exc)
+
+    pool = [threading.Thread(target=work, args=(t,), daemon=True) for t in range(1, threads)]
+    for thread in pool:
+        thread.start()
+    work(0)
+    for thread in pool:
+        thread.join()
+    if errors:
+        raise errors[0]
 
 
 def _required_numba() -> Any:
@@ -149,13 +151,6 @@ def njit(**options: Any) -> Callable[[Callable[..., Any]], Callable[..., Any]]:
     """``numba.njit`` with ``cache=True`` (compiled once per installation and signature, then
     loaded from disk) and ``nogil=True``; imports numba."""
     return _required_numba().njit(cache=True, nogil=True, **options)
-
-
-def __getattr__(name: str) -> Any:
-    """``prange``: ``numba.prange`` (imports numba on first access)."""
-    if name == "prange":
-        return _required_numba().prange
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def typed_list(arrays: list[np.ndarray]) -> Any:

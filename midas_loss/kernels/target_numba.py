@@ -46,14 +46,14 @@ from .cluster_numba import (
     _store_row,
 )
 from .modes_numba import _DE_BRUIJN_TABLE, BLOCK, _block_modes
-from .runtime import as_array, njit, prange, run, scalar, typed_list
+from .runtime import as_array, njit, run, scalar, typed_list
 
 __all__ = ["target_numba"]
 
 
-@njit(parallel=True)
+@njit()
 def _target_kernel(
-    xs, label, num_bins, eps, sigma, k, radius, min_pts, label_weight, label_scale, drop_noise, redo_above, out,
+    first, step, xs, label, num_bins, eps, sigma, k, radius, min_pts, label_weight, label_scale, drop_noise, redo_above, out,
     counts, block, table,
 ):  # pragma: no cover - compiled (numba does not report coverage)
     """Target of every pixel from the members ``xs`` (a typed list of M (B, D, H, W) volumes) and
@@ -69,7 +69,7 @@ def _target_kernel(
     nq = (nd + 63) // 64
     p = n_members * k + 1  # points of a pixel at most: every kept mode, then the label point
     dt = out.dtype
-    for row in prange(nb * nh):
+    for row in range(first, nb * nh, step):
         b = row // nh
         y = row - b * nh
         # Algorithm 1's scratch.
@@ -177,8 +177,8 @@ def target_numba(
     ``members`` must be float32 or float64 CPU volumes of one dtype, the compute dtype; they
     are read in place when contiguous (else copied). ``disp`` is converted to that dtype.
     ``radius`` is clamped to the dtype's largest finite value, as
-    :func:`midas_loss.cluster_modes` does. The kernel is compiled once per dtype and number of
-    members.
+    :func:`midas_loss.cluster_modes` does. The kernel is compiled once per dtype, whatever the
+    number of members.
 
     Shape:
         - members: M x (B, D, H, W)
@@ -199,7 +199,7 @@ def target_numba(
         int(min_pts), scalar(label_weight, dt), scalar(label_scale, dt), bool(drop_noise),
     )
     if counts.size:
-        run(_target_kernel, xs, label, *args, -1, as_array(out), counts, BLOCK, _DE_BRUIJN_TABLE)
+        run(_target_kernel, b_ * h, xs, label, *args, -1, as_array(out), counts, BLOCK, _DE_BRUIJN_TABLE)
     if max_clusters is not None:
         return out
     k_out = int(counts.max()) if counts.size else 0
@@ -210,5 +210,5 @@ def target_numba(
     full[:, :slots] = out
     del out
     fill_empty(full[:, slots:], dim=2)
-    run(_target_kernel, xs, label, *args, slots, as_array(full), counts, BLOCK, _DE_BRUIJN_TABLE)
+    run(_target_kernel, b_ * h, xs, label, *args, slots, as_array(full), counts, BLOCK, _DE_BRUIJN_TABLE)
     return full

@@ -100,10 +100,8 @@ def write_figures(
         for s in results["students"]
         if s["seed"] == first_seed
     ]
-    disp_cmap = plt.get_cmap("turbo").copy()
-    disp_cmap.set_bad("0.6")
-    err_cmap = plt.get_cmap("magma").copy()
-    err_cmap.set_bad("0.6")
+    disp_cmap = plt.get_cmap("turbo").with_extremes(bad="0.6")
+    err_cmap = plt.get_cmap("magma").with_extremes(bad="0.6")
     for res in results["resolutions"]:
         pair = load_motorcycle(res)  # type: ignore[arg-type]
         gt = pair.disparity.numpy()

@@ -7,12 +7,15 @@
   ``workers = 1``) that feeds a :class:`~midas_loss.core.progress.Progress` bar;
 * the time estimate: :func:`calibrate`, :func:`schedule`, :func:`estimate_seconds`;
 * the target stage: :func:`generate_targets` runs the real ``midas-loss generate`` command line
-  in a subprocess, :func:`num_slots` reads back the slots it wrote.
+  (in this process for one worker, under ``torch.distributed.run`` for several),
+  :func:`num_slots` reads back the slots it wrote.
 """
 
 from __future__ import annotations
 
 import concurrent.futures as cf
+import contextlib
+import io
 import multiprocessing as mp
 import os
 import queue as queue_mod
@@ -258,11 +261,15 @@ def generate_targets(
     extra: list[str],
     log: Callable[[str], None],
 ) -> float:
-    """Build targets with the real command line (``midas-loss generate``) in a subprocess.
+    """Build targets with the real command line (``midas-loss generate``).
+
+    With one worker the command runs in this process (``midas_loss.cli.main`` on the printed
+    arguments, on ``cfg.threads`` threads); with several, in ``torch.distributed.run`` with one
+    process per worker.
 
     Args:
         cfg: The settings (workers, threads, progress).
-        out: Working folder of the subprocess.
+        out: Working folder of the subprocess (all paths are absolute).
         filelist: The training file list (its folder is the data root).
         cache: Output folder of the targets.
         spec: The ``--ensemble`` specification.
@@ -301,22 +308,43 @@ def generate_targets(
     ]
     if not cfg.progress:
         cmd.append("--no-progress")
-    env = dict(os.environ)
-    env["PYTHONPATH"] = _PACKAGE_PARENT + os.pathsep + env.get("PYTHONPATH", "")
-    env["OMP_NUM_THREADS"] = str(cfg.threads)
-    env["CUDA_VISIBLE_DEVICES"] = ""
     log("$ " + " ".join(c if " " not in c else repr(c) for c in cmd[1:]))
     t0 = time.perf_counter()
-    proc = subprocess.run(
-        cmd, env=env, cwd=str(out), stdout=subprocess.PIPE, stderr=None, text=True
-    )
-    if proc.stdout:
-        log(proc.stdout.rstrip())
-    if proc.returncode != 0:
-        raise RuntimeError(
-            f"midas-loss generate failed with exit status {proc.returncode}: {' '.join(cmd)}"
+    if cfg.workers > 1:
+        env = dict(os.environ)
+        env["PYTHONPATH"] = _PACKAGE_PARENT + os.pathsep + env.get("PYTHONPATH", "")
+        env["OMP_NUM_THREADS"] = str(cfg.threads)
+        env["CUDA_VISIBLE_DEVICES"] = ""
+        proc = subprocess.run(
+            cmd, env=env, cwd=str(out), stdout=subprocess.PIPE, stderr=None, text=True
         )
+        status, printed = proc.returncode, proc.stdout
+    else:
+        status, printed = _generate_here(cmd[cmd.index("midas_loss") + 1 :], cfg.threads)
+    if printed:
+        log(printed.rstrip())
+    if status != 0:
+        raise RuntimeError(f"midas-loss generate failed with exit status {status}: {' '.join(cmd)}")
     return time.perf_counter() - t0
+
+
+def _generate_here(argv: list[str], threads: int) -> tuple[int, str]:
+    """``midas-loss`` with ``argv`` in this process on ``threads`` threads: (exit status, what
+    it printed on stdout)."""
+    from ..cli import main as cli_main  # the command line imports the toy pipeline
+
+    previous = torch.get_num_threads()
+    printed = io.StringIO()
+    torch.set_num_threads(threads)
+    try:
+        with contextlib.redirect_stdout(printed):
+            try:
+                status = cli_main(argv)
+            except SystemExit as exc:  # argparse's errors
+                status = exc.code if isinstance(exc.code, int) else 1
+    finally:
+        torch.set_num_threads(previous)
+    return status, printed.getvalue()
 
 
 def num_slots(cache: Path) -> int:
