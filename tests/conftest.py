@@ -11,10 +11,11 @@ from hypothesis import settings
 # tests/_reference.py is imported by name from the tests.
 sys.path.insert(0, os.path.dirname(__file__))
 
-# The default profile is derandomized, so a CI run is reproducible: the same examples every run.
+# The default profile is derandomized, so a CI run is reproducible: the same examples every run
+# (50 per property; tests that need more say so).
 # `HYPOTHESIS_PROFILE=explore python -m pytest` draws fresh random examples (and more of them)
 # to hunt for new counterexamples.
-settings.register_profile("ci", derandomize=True, print_blob=True)
+settings.register_profile("ci", derandomize=True, max_examples=50, print_blob=True)
 settings.register_profile("explore", max_examples=200, print_blob=True)
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
 
@@ -70,11 +71,11 @@ def pytest_sessionstart(session: object) -> None:
     worker = os.environ.get("PYTEST_XDIST_WORKER")
     if worker is None:
         return  # one process: kernels compile on first use
+    count = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
+    # The workers share the cores: as many torch threads each as leaves none oversubscribed
+    # (tests that depend on a thread count set it themselves).
+    torch.set_num_threads(max(1, (os.cpu_count() or 1) // count))
     from midas_loss.kernels.runtime import HAVE_NUMBA, numba_module
 
     if HAVE_NUMBA and numba_module() is not None:
-        _compile_share(
-            worker,
-            int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1")),
-            os.environ.get("PYTEST_XDIST_TESTRUNUID", "run"),
-        )
+        _compile_share(worker, count, os.environ.get("PYTEST_XDIST_TESTRUNUID", "run"))

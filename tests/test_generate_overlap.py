@@ -84,20 +84,27 @@ def tiny(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, str]:
     return root, make_dataset(root, n=6), write_ensemble(root)
 
 
-def children() -> set[int]:
-    """Live child processes of this process (all threads), from /proc, but for
-    multiprocessing's resource tracker (one per interpreter, shared by every pool)."""
+def _child_pids(pid: int) -> set[int]:
     pids: set[int] = set()
-    for task in Path(f"/proc/{os.getpid()}/task").iterdir():
+    for task in Path(f"/proc/{pid}/task").iterdir():
         text = (task / "children").read_text() if (task / "children").exists() else ""
         pids.update(int(p) for p in text.split())
+    return pids
+
+
+def children() -> set[int]:
+    """Live worker processes of this process, from /proc: its children (all threads) and the
+    children of multiprocessing's fork server (the workers fork from it), but neither the
+    server nor the resource tracker (one each per interpreter, shared by every pool)."""
     live = set()
-    for p in pids:
+    for p in _child_pids(os.getpid()):
         try:
             cmd = Path(f"/proc/{p}/cmdline").read_bytes()
         except OSError:
             continue
-        if b"resource_tracker" not in cmd:
+        if b"forkserver" in cmd:
+            live.update(_child_pids(p))
+        elif b"resource_tracker" not in cmd:
             live.add(p)
     return live
 
@@ -113,7 +120,9 @@ def same_files(a: Path, b: Path) -> None:
 def test_overlap_writes_the_same_bytes(toy, tmp_path: Path, preset: str) -> None:
     root, lst = toy
     runs = {}
-    for mode, workers in (("device", None), ("cpu", 1), ("cpu", 0)):
+    # A worker process builds whichever target it is handed: one preset is enough for them.
+    modes = (("device", None), ("cpu", 1), ("cpu", 0)) if preset == "paper" else (("device", None), ("cpu", 0))
+    for mode, workers in modes:
         out = tmp_path / f"{mode}{workers}"
         s = generate_targets(
             lst,
@@ -129,8 +138,8 @@ def test_overlap_writes_the_same_bytes(toy, tmp_path: Path, preset: str) -> None
         assert (s.done, s.failed, s.target_device) == (5, [], mode)
         assert s.target_workers == (workers or 0)
         runs[mode, workers] = out
-    same_files(runs["device", None], runs["cpu", 1])
-    same_files(runs["device", None], runs["cpu", 0])
+    for run in runs:
+        same_files(runs["device", None], runs[run])
     assert not children()
 
 

@@ -32,6 +32,7 @@ from typing import Any, NamedTuple
 import torch
 from torch import Tensor, nn
 
+from ..core.processes import worker_context
 from .stages import WriteSettings, build_target, finish_target, write_target
 from .summary import ImageStats
 
@@ -46,7 +47,7 @@ __all__ = [
     "worker_threads",
 ]
 
-#: Seconds charged to starting the worker processes (spawn, importing torch, unpickling the
+#: Seconds charged to starting the worker processes (the server's import of torch, unpickling the
 #: target) when ``target_device="auto"`` weighs overlapping against running in order.
 START_COST = 10.0
 
@@ -230,15 +231,13 @@ class TargetPool:
         threads: int,
         max_in_flight: int,
     ) -> None:
-        import torch.multiprocessing as tmp
-
         if workers < 1:
             raise ValueError(f"workers: expected at least 1, got {workers}")
         if max_in_flight < workers:
             raise ValueError(
                 f"max_in_flight: expected at least workers = {workers}, got {max_in_flight}"
             )
-        self._ctx = tmp.get_context("spawn")
+        self._ctx = worker_context([__name__])
         self._args = (copy.deepcopy(target).cpu(), ws, threads)
         self.max_in_flight = max_in_flight
         self.peak = 0

@@ -3,7 +3,7 @@
 * the worker side: :func:`init_worker` (per spawned process), :func:`write_shard` (render part
   of the training set) and :func:`run_job` (train and evaluate one network), which report
   progress to the driver through a queue;
-* :class:`Runner`: a pool of spawned one-thread processes (or this process, for
+* :class:`Runner`: a pool of one-thread worker processes (or this process, for
   ``workers = 1``) that feeds a :class:`~midas_loss.core.progress.Progress` bar;
 * the time estimate: :func:`calibrate`, :func:`schedule`, :func:`estimate_seconds`;
 * the target stage: :func:`generate_targets` runs the real ``midas-loss generate`` command line
@@ -16,7 +16,6 @@ from __future__ import annotations
 import concurrent.futures as cf
 import contextlib
 import io
-import multiprocessing as mp
 import os
 import queue as queue_mod
 import subprocess
@@ -28,6 +27,7 @@ from typing import Any
 
 import torch
 
+from ..core.processes import worker_context
 from ..core.progress import Progress
 from .config import DemoConfig
 from .training import build_net, evaluate_checkpoint, train
@@ -94,7 +94,7 @@ def run_job(job: dict[str, Any]) -> dict[str, Any]:
 
 
 class Runner:
-    """Runs jobs in a pool of spawned processes (or in this one, for ``workers = 1``).
+    """Runs jobs in a pool of worker processes (or in this one, for ``workers = 1``).
 
     Args:
         workers: Processes; 1 runs the jobs here, in order.
@@ -106,7 +106,7 @@ class Runner:
         self.pool: cf.ProcessPoolExecutor | None = None
         self.queue: Any = None
         if workers > 1:
-            ctx = mp.get_context("spawn")
+            ctx = worker_context([__name__])
             self.queue = ctx.Queue()
             self.pool = cf.ProcessPoolExecutor(
                 workers, mp_context=ctx, initializer=init_worker, initargs=(self.queue, threads)
