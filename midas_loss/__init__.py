@@ -31,7 +31,13 @@ from .losses import (
     mixture_laplacian_ce,
 )
 from .metrics import D1, EPE, BadPixelRate, StereoMetrics, bad_pixel_rate, d1, epe
-from .mixture import RenderMixture, laplacian_log_normalizer, render_mixture
+from .mixture import (
+    DownsampleTarget,
+    RenderMixture,
+    downsample_target,
+    laplacian_log_normalizer,
+    render_mixture,
+)
 from .modes import count_modes, find_modes
 from .offline.generate import generate_targets
 from .offline.summary import GenerationSummary
@@ -42,6 +48,7 @@ __all__ = [
     "D1",
     "DEFAULT_MAX_MODES",
     "DME",
+    "DownsampleTarget",
     "EPE",
     "GWCNET_WEIGHTS",
     "PCWNET_WEIGHTS",
@@ -65,6 +72,7 @@ __all__ = [
     "count_modes",
     "d1",
     "dme",
+    "downsample_target",
     "epe",
     "find_modes",
     "generate_targets",

@@ -1,5 +1,8 @@
 """Discrete mixtures of Laplacians over disparity bins: closed-form normaliser and rendering.
 
+:func:`downsample_target` brings a target to a coarser bin axis and image grid (bins summed in
+groups, pixels averaged in blocks), for networks supervised at a lower resolution.
+
 A mode ``(w, mu, b)`` stands for the discrete Laplacian over bins ``d = 0..D-1``::
 
     p(d) = exp(-|d - mu| / b) / Z(mu, b),      Z(mu, b) = sum_{d=0}^{D-1} exp(-|d - mu| / b)
@@ -36,7 +39,13 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from .core.checks import check_number, check_params
+from .core.checks import (
+    check_floating,
+    check_mask,
+    check_number,
+    check_params,
+    shape_of,
+)
 from .core.dtypes import compute_dtype
 from .kernels.render import (
     Workspace,
@@ -52,8 +61,10 @@ from .kernels.render import (
 
 __all__ = [
     "MIN_SCALE",
+    "DownsampleTarget",
     "RenderMixture",
     "default_chunk_elements",
+    "downsample_target",
     "exp_floor",
     "laplacian_log_normalizer",
     "mixture_weight",
@@ -193,3 +204,141 @@ class RenderMixture(nn.Module):
 
     def extra_repr(self) -> str:
         return f"num_bins={self.num_bins}, min_scale={self.min_scale}"
+
+
+def _dense_rows(target: Tensor, num_bins: int, r0: int, r1: int, min_scale: float) -> Tensor:
+    """Rows ``r0:r1`` of the target as a dense (B, D, rows, W) distribution."""
+    if target.dim() == 4:
+        return target[:, :, r0:r1].to(compute_dtype(target.dtype))
+    return render_mixture(target[..., r0:r1, :], num_bins, min_scale=min_scale)
+
+
+def downsample_target(
+    target: Tensor,
+    num_bins: int | None = None,
+    *,
+    bin_group: int = 4,
+    pool: int = 4,
+    valid_mask: Tensor | None = None,
+    min_scale: float = MIN_SCALE,
+) -> Tensor:
+    """A target distribution brought to a coarser disparity axis and image grid.
+
+    Bins ``g*j .. g*j + g - 1`` are summed into bin ``j`` (``D -> D / g``, ``g = bin_group``), so
+    coarse bin ``j`` holds the mass of the fine disparities ``[g*j, g*j + g)``; then each
+    ``pool`` x ``pool`` block of pixels is averaged over its valid pixels (``H -> H / pool``,
+    ``W -> W / pool``). A block with at least one valid pixel sums to 1 (to float rounding); a
+    block without one is all zeros (no weight: the losses skip it). This is the target of a
+    network's quarter-resolution distribution over ``D / 4`` bins (IGEV's initial disparity) with
+    the defaults. The dense full-resolution target is rendered in bands of rows, never whole.
+
+    Args:
+        target: Mode parameters (channels w, mu, b) or a dense distribution over D bins.
+        num_bins: D, the fine number of bins (needed for mode parameters; for a dense target
+            None or its D).
+        bin_group: ``g``, bins summed into one (D must be a multiple of it).
+        pool: Block side in pixels (H and W must be multiples of it).
+        valid_mask: Pixels that take part (None: those whose target has weight).
+        min_scale: Floor of the Laplace scale when rendering mode parameters.
+
+    Returns:
+        The coarse distribution, float32 (float64 for a float64 target), on the target's device.
+
+    Raises:
+        ValueError: D, H or W not a multiple of ``bin_group`` / ``pool``, a missing or
+            mismatched ``num_bins``, or a ``valid_mask`` of another size.
+
+    Shape:
+        - target: (B, K, 3, H, W) or (B, D, H, W)
+        - valid_mask: (B, H, W)
+        - output: (B, D / bin_group, H / pool, W / pool)
+    """
+    target = check_floating("target", target)
+    if target.dim() == 5:
+        target = check_params("target", target)
+        if num_bins is None:
+            raise ValueError("num_bins: expected D (an integer >= 1) for mode parameters, got None")
+    elif target.dim() != 4:
+        raise ValueError(
+            "target: expected mode parameters (B, K, 3, H, W) or a dense distribution "
+            f"(B, D, H, W), got shape {shape_of(target)}"
+        )
+    elif num_bins is not None and num_bins != target.shape[1]:
+        raise ValueError(
+            f"num_bins: expected the dense target's D = {target.shape[1]} (or None), got {num_bins}"
+        )
+    d = int(check_number("num_bins", target.shape[1] if num_bins is None else num_bins, minimum=1, integer=True))
+    g = int(check_number("bin_group", bin_group, minimum=1, integer=True))
+    p = int(check_number("pool", pool, minimum=1, integer=True))
+    check_number("min_scale", min_scale, minimum=0.0, strict_min=True)
+    b_, h, w = target.shape[0], target.shape[-2], target.shape[-1]
+    if d % g:
+        raise ValueError(f"bin_group: expected a divisor of the number of bins D = {d}, got {g}")
+    if h % p or w % p:
+        raise ValueError(f"pool: expected a divisor of the image size H x W = {h} x {w}, got {p}")
+    if valid_mask is not None:
+        valid_mask = check_mask("valid_mask", valid_mask, b_, h, w)
+        if valid_mask.device != target.device:
+            raise ValueError(
+                f"valid_mask: expected the target's device {target.device}, got {valid_mask.device}"
+            )
+    dtype = compute_dtype(target.dtype)
+    out = torch.zeros((b_, d // g, h // p, w // p), dtype=dtype, device=target.device)
+    row_elems = max(b_ * d * w * (1 if target.dim() == 4 else max(int(target.shape[1]), 1)), 1)
+    band = max(p, default_chunk_elements(target.device) // row_elems // p * p)
+    with torch.no_grad():
+        for r0 in range(0, h, band):
+            r1 = min(r0 + band, h)
+            dense = _dense_rows(target.detach(), d, r0, r1, min_scale)  # (B, D, rows, W)
+            if valid_mask is None:
+                keep = dense.sum(1) > 0
+            else:
+                keep = valid_mask[:, r0:r1]
+            dense = dense * keep.unsqueeze(1).to(dtype)
+            rows = r1 - r0
+            coarse = dense.reshape(b_, d // g, g, rows, w).sum(2)
+            coarse = coarse.reshape(b_, d // g, rows // p, p, w // p, p).sum((3, 5))
+            count = keep.to(dtype).reshape(b_, rows // p, p, w // p, p).sum((2, 4))
+            out[:, :, r0 // p : r1 // p] = coarse / count.clamp_min(1.0).unsqueeze(1)
+    return out
+
+
+class DownsampleTarget(nn.Module):
+    """Module form of :func:`downsample_target` (holds ``num_bins``, ``bin_group``, ``pool``).
+
+    Shape:
+        - target: (B, K, 3, H, W) or (B, D, H, W)
+        - valid_mask: (B, H, W), optional
+        - output: (B, D / bin_group, H / pool, W / pool)
+    """
+
+    def __init__(
+        self,
+        num_bins: int,
+        *,
+        bin_group: int = 4,
+        pool: int = 4,
+        min_scale: float = MIN_SCALE,
+    ) -> None:
+        super().__init__()
+        self.num_bins = int(check_number("num_bins", num_bins, minimum=1, integer=True))
+        self.bin_group = int(check_number("bin_group", bin_group, minimum=1, integer=True))
+        self.pool = int(check_number("pool", pool, minimum=1, integer=True))
+        self.min_scale = float(check_number("min_scale", min_scale, minimum=0.0, strict_min=True))
+        if self.num_bins % self.bin_group:
+            raise ValueError(
+                f"bin_group: expected a divisor of num_bins = {self.num_bins}, got {self.bin_group}"
+            )
+
+    def forward(self, target: Tensor, valid_mask: Tensor | None = None) -> Tensor:
+        return downsample_target(
+            target,
+            self.num_bins,
+            bin_group=self.bin_group,
+            pool=self.pool,
+            valid_mask=valid_mask,
+            min_scale=self.min_scale,
+        )
+
+    def extra_repr(self) -> str:
+        return f"num_bins={self.num_bins}, bin_group={self.bin_group}, pool={self.pool}"

@@ -25,6 +25,7 @@ PUBLIC_API = [
     "D1",
     "DEFAULT_MAX_MODES",
     "DME",
+    "DownsampleTarget",
     "EPE",
     "GWCNET_WEIGHTS",
     "PCWNET_WEIGHTS",
@@ -48,6 +49,7 @@ PUBLIC_API = [
     "count_modes",
     "d1",
     "dme",
+    "downsample_target",
     "epe",
     "find_modes",
     "generate_targets",
@@ -142,7 +144,7 @@ CLI_OPTIONS = {
 
 
 #: Subpackages that are applications of the library; the library never imports them.
-APPLICATIONS = ("cli", "toy", "adapters")
+APPLICATIONS = ("cli", "toy", "adapters", "openstereo")
 
 
 def test_public_api_is_pinned() -> None:

@@ -1,0 +1,140 @@
+"""The ``MIDAS:`` section of an OpenStereo config (internal API).
+
+Example (keys are upper case like the rest of an OpenStereo config; lower case is accepted)::
+
+    MIDAS:
+        CACHE_DIR: /data/SceneFlow/midas_cache   # midas-loss generate --root DATA_PATH --out DIR
+        PRESET: paper                            # paper | official (valid-pixel rule)
+        HEAD_WEIGHTS: [0.5, 0.7, 1.0]            # one per captured head; default upstream's
+        ESTIMATOR: dme                           # dme | soft_argmin, at evaluation
+        NUM_SLOTS: 5                             # pad every target to K slots (optional)
+        SELF_TEST_SIZE: [256, 512]               # start-up self-test input (optional)
+
+Without the section, training is upstream's.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from collections.abc import Mapping
+from typing import Any, Literal
+
+from ..core.checks import check_choice, check_number
+from ..presets import PRESETS
+
+__all__ = ["ESTIMATORS", "MidasConfig", "attr_dict", "midas_config"]
+
+Estimator = Literal["dme", "soft_argmin"]
+#: The ``ESTIMATOR`` choices.
+ESTIMATORS: tuple[str, ...] = ("dme", "soft_argmin")
+_KEYS = ("CACHE_DIR", "PRESET", "HEAD_WEIGHTS", "ESTIMATOR", "NUM_SLOTS", "SELF_TEST_SIZE")
+
+
+@dataclasses.dataclass(frozen=True)
+class MidasConfig:
+    """The parsed ``MIDAS:`` section.
+
+    Attributes:
+        cache_dir: Folder of the target cache (``midas-loss generate --out``), mirroring the
+            data set's disparity paths relative to its ``DATA_PATH``.
+        preset: Valid-pixel rule of the loss, ``"paper"`` or ``"official"``.
+        head_weights: Weight of each captured head (None: the upstream deep-supervision weights).
+        estimator: Disparity at evaluation: ``"dme"`` (from the final volume) or
+            ``"soft_argmin"`` (upstream's output).
+        num_slots: Pad each target to this many slots (None: as stored; the collate function
+            pads a batch to its largest K anyway).
+        self_test_size: (H, W) of the start-up self-test input (None: the training crop).
+    """
+
+    cache_dir: str
+    preset: str = "paper"
+    head_weights: tuple[float, ...] | None = None
+    estimator: Estimator = "soft_argmin"
+    num_slots: int | None = None
+    self_test_size: tuple[int, int] | None = None
+
+
+def _pair(name: str, value: Any) -> tuple[int, int] | None:
+    if value is None:
+        return None
+    if isinstance(value, (str, bytes)) or not hasattr(value, "__len__") or len(value) != 2:
+        raise ValueError(f"{name}: expected [height, width], got {value!r}")
+    h = int(check_number(f"{name}[0]", value[0], minimum=1, integer=True))
+    w = int(check_number(f"{name}[1]", value[1], minimum=1, integer=True))
+    return h, w
+
+
+def midas_config(section: Mapping[str, Any] | None) -> MidasConfig | None:
+    """Parse a config's ``MIDAS:`` section (None or absent: None, upstream training).
+
+    Raises:
+        TypeError: The section is not a mapping, or a value has the wrong type.
+        ValueError: Unknown keys, a missing ``CACHE_DIR``, or a value out of its range; the
+            message names the key (``MIDAS.KEY``), what was expected and what was given.
+    """
+    if section is None:
+        return None
+    if not isinstance(section, Mapping):
+        raise TypeError(f"MIDAS: expected a mapping of settings, got {type(section).__name__}")
+    values = {str(k).upper(): v for k, v in section.items()}
+    unknown = sorted(set(values) - set(_KEYS))
+    if unknown:
+        raise ValueError(f"MIDAS: expected keys among {', '.join(_KEYS)}, got unknown {unknown}")
+    cache = values.get("CACHE_DIR")
+    if not isinstance(cache, (str, os.PathLike)) or not os.fspath(cache):
+        raise ValueError(f"MIDAS.CACHE_DIR: expected the target cache folder, got {cache!r}")
+    preset = str(check_choice("MIDAS.PRESET", values.get("PRESET", "paper"), PRESETS))
+    estimator = str(check_choice("MIDAS.ESTIMATOR", values.get("ESTIMATOR", "soft_argmin"), ESTIMATORS))
+    weights = values.get("HEAD_WEIGHTS")
+    if weights is not None:
+        if isinstance(weights, (str, bytes)) or not hasattr(weights, "__iter__"):
+            raise TypeError(f"MIDAS.HEAD_WEIGHTS: expected a list of numbers, got {weights!r}")
+        weights = tuple(
+            float(check_number(f"MIDAS.HEAD_WEIGHTS[{i}]", w, minimum=0.0))
+            for i, w in enumerate(weights)
+        )
+        if not weights:
+            raise ValueError("MIDAS.HEAD_WEIGHTS: expected at least one weight, got []")
+    slots = values.get("NUM_SLOTS")
+    if slots is not None:
+        slots = int(check_number("MIDAS.NUM_SLOTS", slots, minimum=1, integer=True))
+    return MidasConfig(
+        cache_dir=os.fspath(cache),
+        preset=preset,
+        head_weights=weights,
+        estimator=estimator,  # type: ignore[arg-type]
+        num_slots=slots,
+        self_test_size=_pair("MIDAS.SELF_TEST_SIZE", values.get("SELF_TEST_SIZE")),
+    )
+
+
+class _AttrDict(dict):  # type: ignore[type-arg]
+    """A dict whose keys are also attributes (what OpenStereo's models expect of a config)."""
+
+    def __getattr__(self, name: str) -> Any:
+        try:
+            return self[name]
+        except KeyError as e:
+            raise AttributeError(name) from e
+
+    def __setattr__(self, name: str, value: Any) -> None:
+        self[name] = value
+
+
+def attr_dict(value: Any) -> Any:
+    """A config tree with attribute access: ``easydict.EasyDict`` (what OpenStereo uses) when
+    installed, else an equivalent dict subclass; lists are converted element-wise."""
+    try:
+        from easydict import EasyDict
+    except ImportError:
+        return _attr(value)
+    return EasyDict(value)
+
+
+def _attr(value: Any) -> Any:
+    if isinstance(value, Mapping):
+        return _AttrDict({k: _attr(v) for k, v in value.items()})
+    if isinstance(value, list):
+        return [_attr(v) for v in value]
+    return value

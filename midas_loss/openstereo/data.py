@@ -1,0 +1,234 @@
+"""Cached targets in OpenStereo's SceneFlow data set (internal API).
+
+:func:`target_dataset` derives a data set class from OpenStereo's ``SceneFlowDataset`` that is
+registered under the same name (configs and ``DATA_PATH`` stay as they are). In training it
+adds a coordinate grid (H, W, 2) to each sample before the config's transforms run; the
+transforms crop it like every (H, W, ...) array, so afterwards the grid *is* the window the
+images and the disparity were cut to. The target is then read from the cache for exactly that
+window (:func:`midas_loss.load_target` with ``crop``) and checked against the grid, and the
+sample gets it under :data:`~midas_loss.openstereo.loss.TARGET_KEY` as (K, 3, h, w). In
+evaluation no target is read.
+
+Transforms that move pixels of named keys only (scaling, flips, padding) would leave the
+target behind; :func:`check_transforms` refuses them at start-up. :func:`pad_collate` pads the
+targets of a batch to one K before OpenStereo's own collate function.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from ..adapters import target_file
+from ..core.slots import pad_slots
+from ..io import CacheFileError, load_target, read_metadata, read_target_shape
+from .config import MidasConfig
+from .loss import TARGET_KEY
+
+__all__ = [
+    "ALIGNED_TRANSFORMS",
+    "GRID_KEY",
+    "REFUSED_TRANSFORMS",
+    "cache_file_for",
+    "check_cache",
+    "check_transforms",
+    "crop_window",
+    "pad_collate",
+    "target_dataset",
+]
+
+#: Key of the coordinate grid while the transforms run (removed before the sample is returned).
+GRID_KEY = "midas_grid"
+
+#: Transforms of the pinned commit that keep every (H, W, ...) array aligned: crops of all keys,
+#: and changes of pixel values (colour, normalisation, erasing) or of layout of the images only.
+ALIGNED_TRANSFORMS: frozenset[str] = frozenset(
+    {
+        "RandomCrop",
+        "RightBottomCrop",
+        "TransposeImage",
+        "ToTensor",
+        "NormalizeImage",
+        "NormalizeToMinusOneOne",
+        "StereoColorJitter",
+        "RandomErase",
+    }
+)
+
+#: Transforms that move pixels of named keys only, with the reason.
+REFUSED_TRANSFORMS: dict[str, str] = {
+    "RandomScale": "resizes the images and the disparity only",
+    "RandomSparseScale": "resizes the images and the disparity only",
+    "RandomFlip": "flips the images and the disparity only",
+    "RightTopPad": "pads the images, disparity and masks only",
+    "DivisiblePad": "pads the images, disparity and masks only",
+    "CropOrPad": "may pad the images, disparity and masks only",
+}
+
+
+def check_transforms(names: Sequence[str]) -> None:
+    """Refuse a training pipeline that would move pixels without the target.
+
+    Raises:
+        ValueError: Naming each refused transform and why (unknown names are refused too:
+            nothing says they keep the target aligned).
+    """
+    bad = []
+    for n in names:
+        if n in ALIGNED_TRANSFORMS:
+            continue
+        why = REFUSED_TRANSFORMS.get(n, "is not known to keep extra (H, W, ...) arrays aligned")
+        bad.append(f"{n} ({why})")
+    if bad:
+        raise ValueError(
+            "DATA_CONFIG.DATA_TRANSFORM.TRAINING: expected transforms that keep the cached "
+            f"target aligned ({', '.join(sorted(ALIGNED_TRANSFORMS))}), got {'; '.join(bad)}"
+        )
+
+
+def cache_file_for(cache_dir: str, root: str, disp_path: str) -> str:
+    """The cache file of a sample: its disparity path (relative to the data set's
+    ``DATA_PATH``, as in OpenStereo's split files) mirrored under ``cache_dir`` with ``.npz``,
+    what ``midas-loss generate --root DATA_PATH --out CACHE_DIR`` writes. The one place that
+    maps a sample to its cache file."""
+    return target_file(cache_dir, os.path.join(root, disp_path), root)
+
+
+def check_cache(path: str, num_bins: int) -> None:
+    """Start-up check of one cache file: it reads, and its metadata (when it has any: the
+    authors' files have none) was built for ``num_bins`` bins.
+
+    Raises:
+        CacheFileError: A missing or unreadable file.
+        ValueError: Metadata for another number of bins.
+    """
+    read_target_shape(path)
+    meta = read_metadata(path)
+    if meta is not None and meta.get("num_bins") not in (None, num_bins):
+        raise ValueError(
+            f"MIDAS.CACHE_DIR: expected targets for MODEL.MAX_DISP = {num_bins} bins, "
+            f"{path} was generated for {meta['num_bins']}"
+        )
+
+
+def _grid(height: int, width: int) -> np.ndarray:
+    rows = np.broadcast_to(np.arange(height, dtype=np.int32)[:, None], (height, width))
+    cols = np.broadcast_to(np.arange(width, dtype=np.int32)[None, :], (height, width))
+    return np.stack((rows, cols), axis=-1)
+
+
+def crop_window(grid: Any, size: tuple[int, int]) -> tuple[int, int, int, int]:
+    """The window ``(top, left, height, width)`` a transformed coordinate grid stands for.
+
+    Raises:
+        RuntimeError: The grid is not an unmoved window of ``size`` (a transform moved the
+            images or the disparity without it).
+
+    Shape:
+        - grid: (h, w, 2), rows then columns
+    """
+    g = grid if isinstance(grid, Tensor) else torch.from_numpy(np.ascontiguousarray(grid))
+    g = g.to(torch.int64)
+    h, w = size
+    if g.dim() != 3 or tuple(g.shape) != (h, w, 2):
+        raise RuntimeError(
+            f"{GRID_KEY}: expected the disparity's window ({h}, {w}, 2) after the transforms, "
+            f"got {tuple(g.shape)}; a transform moved pixels without the target"
+        )
+    top, left = int(g[0, 0, 0]), int(g[0, 0, 1])
+    want_r = torch.arange(top, top + h).view(h, 1).expand(h, w)
+    want_c = torch.arange(left, left + w).view(1, w).expand(h, w)
+    if not (torch.equal(g[..., 0], want_r) and torch.equal(g[..., 1], want_c)):
+        raise RuntimeError(
+            f"{GRID_KEY}: expected a plain window at ({top}, {left}) after the transforms, got "
+            "moved coordinates; a transform flipped, scaled or padded pixels without the target"
+        )
+    return top, left, h, w
+
+
+class _WithGrid:
+    """Runs the config's transforms on a sample that carries a coordinate grid."""
+
+    def __init__(self, inner: Callable[[dict[str, Any]], dict[str, Any]]) -> None:
+        self.inner = inner
+        self.transforms = getattr(inner, "transforms", [])
+        self.size: tuple[int, int] = (0, 0)
+
+    def __call__(self, sample: dict[str, Any]) -> dict[str, Any]:
+        h, w = np.shape(sample["left"])[:2]
+        self.size = (int(h), int(w))
+        sample[GRID_KEY] = _grid(int(h), int(w))
+        return self.inner(sample)
+
+
+def target_dataset(base: type, config: MidasConfig, num_bins: int) -> type:
+    """A subclass of OpenStereo's ``SceneFlowDataset`` that also yields the cached targets.
+
+    Args:
+        base: OpenStereo's class (``stereo.datasets.__all__["SceneFlowDataset"]``).
+        config: The ``MIDAS:`` section.
+        num_bins: ``MODEL.MAX_DISP`` (checked against the cache's metadata).
+
+    Returns:
+        The class, to register under the same name.
+    """
+
+    class MidasSceneFlowDataset(base):  # type: ignore[misc, valid-type]
+        midas = config
+
+        def __init__(self, data_info: Any, data_cfg: Any, mode: str) -> None:
+            super().__init__(data_info, data_cfg, mode)
+            self.midas_targets = mode == "training" and self.transform is not None
+            if self.midas_targets:
+                check_transforms([type(t).__name__ for t in getattr(self.transform, "transforms", [])])
+                self.transform = _WithGrid(self.transform)
+                if len(self.data_list):
+                    check_cache(self.midas_cache_file(0), num_bins)
+
+        def midas_cache_file(self, idx: int) -> str:
+            return cache_file_for(self.midas.cache_dir, self.root, self.data_list[idx][2])
+
+        def __getitem__(self, idx: int) -> dict[str, Any]:
+            sample = super().__getitem__(idx)
+            if not self.midas_targets:
+                return sample
+            grid = sample.pop(GRID_KEY)
+            disp_hw = tuple(int(s) for s in np.shape(sample["disp"])[-2:])
+            top, left, h, w = crop_window(grid, disp_hw)  # type: ignore[arg-type]
+            path = self.midas_cache_file(idx)
+            shape = read_target_shape(path)
+            if shape[2:] != self.transform.size:
+                raise CacheFileError(
+                    f"{path}: expected a target of the image size {self.transform.size}, got {shape[2:]}"
+                )
+            target = load_target(path, crop=(top, left, h, w))
+            if self.midas.num_slots is not None:
+                target = pad_slots(target, self.midas.num_slots)
+            sample[TARGET_KEY] = target
+            return sample
+
+    MidasSceneFlowDataset.__name__ = MidasSceneFlowDataset.__qualname__ = base.__name__
+    return MidasSceneFlowDataset
+
+
+def pad_collate(collate: Callable[..., Any]) -> Callable[..., Any]:
+    """Wrap OpenStereo's collate function: pad the samples' targets with empty slots to the
+    batch's largest K first (other samples pass unchanged).
+
+    Shape:
+        - each target: (K_i, 3, H, W); collated: (B, max K_i, 3, H, W)
+    """
+
+    def midas_collate(data_list: list[Any], *args: Any, **kwargs: Any) -> Any:
+        if data_list and isinstance(data_list[0], Mapping) and TARGET_KEY in data_list[0]:
+            k = max(int(s[TARGET_KEY].shape[0]) for s in data_list)
+            data_list = [{**s, TARGET_KEY: pad_slots(s[TARGET_KEY], k)} for s in data_list]
+        return collate(data_list, *args, **kwargs)
+
+    midas_collate.__wrapped__ = collate  # type: ignore[attr-defined]
+    return midas_collate

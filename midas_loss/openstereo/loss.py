@@ -1,0 +1,150 @@
+"""The loss that replaces an OpenStereo model's ``get_loss`` when the config has ``MIDAS:``
+(internal API).
+
+``total = sum_h w_h CE_h + kept + 0 * sum(replaced outputs)``:
+
+* ``CE_h``: :func:`midas_loss.mixture_laplacian_ce` of head ``h``'s logits (``log_softmax``)
+  against the cached target, on upstream's mask ``0 < disp < MAX_DISP`` (and the preset's
+  rule), in float32 with autocast off, whatever AMP does to the forward: no NaN from a
+  float16 ``log`` or ``softmax``. IGEV's quarter-resolution head is compared with the target
+  brought to its grid by :func:`midas_loss.downsample_target` (bins summed in groups of 4,
+  4 x 4 pixel blocks averaged).
+* ``kept``: the upstream terms of the outputs that have no volume (IGEV's GRU iterations),
+  computed by upstream's own ``get_loss`` with the replaced outputs set to the ground truth,
+  which makes their smooth-L1 terms exactly 0.
+* the zero-weighted sum keeps every layer that only fed a replaced output (IGEV's
+  upsampling of the initial disparity) in the graph, so that DDP with
+  ``FIND_UNUSED_PARAMETERS: false`` sees every parameter used; their gradients are zero.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from ..losses import mixture_laplacian_ce
+from ..mixture import downsample_target
+from .config import MidasConfig
+from .models import LOGITS_KEY, ModelSpec
+
+__all__ = ["TARGET_KEY", "MidasLoss"]
+
+#: Key of the cached target (B, K, 3, H, W) in a training batch.
+TARGET_KEY = "midas_target"
+
+UpstreamLoss = Callable[[Mapping[str, Any], Mapping[str, Any]], tuple[Tensor, dict[str, Any]]]
+
+
+def _replace(value: Any, gt: Tensor) -> Any:
+    if isinstance(value, Tensor):
+        return gt.reshape(value.shape).to(value.dtype)
+    if isinstance(value, (list, tuple)):
+        return type(value)(_replace(v, gt) for v in value)
+    return value
+
+
+def _tensors(value: Any) -> list[Tensor]:
+    if isinstance(value, Tensor):
+        return [value]
+    if isinstance(value, (list, tuple)):
+        return [t for v in value for t in _tensors(v)]
+    return []
+
+
+class MidasLoss:
+    """``get_loss(model_preds, input_data) -> (loss, tb_info)`` of a model trained with MIDAS.
+
+    Args:
+        spec: The model's spec.
+        config: The ``MIDAS:`` section.
+        max_disp: ``MODEL.MAX_DISP``.
+        upstream: The model's own ``get_loss`` (called for the kept terms only).
+
+    Shape:
+        - model_preds[LOGITS_KEY]: list of (B, D, H, W), D = max_disp // scale
+        - input_data["disp"]: (B, H, W); input_data[TARGET_KEY]: (B, K, 3, H, W)
+    """
+
+    def __init__(
+        self, spec: ModelSpec, config: MidasConfig, max_disp: int, upstream: UpstreamLoss
+    ) -> None:
+        weights = config.head_weights if config.head_weights is not None else spec.weights
+        if len(weights) != spec.heads:
+            raise ValueError(
+                f"MIDAS.HEAD_WEIGHTS: expected {spec.heads} weights for {spec.name} "
+                f"(one per captured head), got {len(weights)}"
+            )
+        if spec.scale != 1 and config.preset != "paper":
+            raise ValueError(
+                f"MIDAS.PRESET: {spec.name} is supervised at 1/{spec.scale} resolution, which "
+                f"only the 'paper' preset supports, got {config.preset!r}"
+            )
+        if spec.scale != 1 and max_disp % spec.scale:
+            raise ValueError(
+                f"MODEL.MAX_DISP: expected a multiple of {spec.scale} for {spec.name}, got {max_disp}"
+            )
+        self.spec = spec
+        self.config = config
+        self.max_disp = int(max_disp)
+        self.weights = tuple(float(w) for w in weights)
+        self.upstream = upstream
+
+    def _target(self, target: Tensor, mask: Tensor) -> tuple[Tensor, Tensor | None, Tensor | None]:
+        """(target, disp-or-None, mask-or-None) at the heads' resolution."""
+        if self.spec.scale == 1:
+            return target, None, mask
+        s = self.spec.scale
+        coarse = downsample_target(target, self.max_disp, bin_group=s, pool=s, valid_mask=mask)
+        return coarse, None, None
+
+    def __call__(
+        self, model_preds: Mapping[str, Any], input_data: Mapping[str, Any]
+    ) -> tuple[Tensor, dict[str, Any]]:
+        logits = model_preds.get(LOGITS_KEY)
+        if not isinstance(logits, (list, tuple)) or len(logits) != self.spec.heads:
+            got = "none" if logits is None else str(len(logits))
+            raise RuntimeError(
+                f"{self.spec.name}: expected {self.spec.heads} captured heads in the output "
+                f"under {LOGITS_KEY!r}, got {got}; was the forward run with gradients enabled?"
+            )
+        if TARGET_KEY not in input_data:
+            raise KeyError(
+                f"input_data: expected the cached target under {TARGET_KEY!r}; the training "
+                "data set must be the MIDAS one (started through midas_loss.openstereo.train)"
+            )
+        disp = input_data["disp"]
+        device = logits[0].device
+        with torch.autocast(device_type=device.type, enabled=False):
+            gt = disp.float()
+            mask = (gt < self.max_disp) & (gt > 0)
+            target, tdisp, tmask = self._target(input_data[TARGET_KEY].to(device).float(), mask)
+            if self.spec.scale == 1:
+                tdisp = gt
+            ce = mixture_laplacian_ce(
+                [lg.float() for lg in logits],
+                target,
+                tdisp,
+                tmask,
+                weights=self.weights,
+                from_logits=True,
+                preset=self.config.preset,
+            )
+            total = ce
+            info: dict[str, Any] = {}
+            if self.spec.kept_terms:
+                preds = dict(model_preds)
+                preds.pop(LOGITS_KEY)
+                preds[self.spec.outputs] = _replace(preds[self.spec.outputs], gt)
+                kept, info = self.upstream(preds, input_data)
+                total = total + kept.float()
+            replaced = _tensors(model_preds.get(self.spec.outputs))
+            if replaced:
+                zero = sum(torch.nan_to_num(t.float(), 0.0, 0.0, 0.0).sum() for t in replaced)
+                total = total + 0.0 * zero
+        info = dict(info)
+        info["scalar/train/loss_midas"] = float(ce.detach())
+        info["scalar/train/loss_disp"] = float(total.detach())
+        return total, info

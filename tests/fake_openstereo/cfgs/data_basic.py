@@ -1,0 +1,3 @@
+DATA_PATH_DICT = {
+    "SceneFlowDataset": "/nonexistent/SceneFlow",
+}

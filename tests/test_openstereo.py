@@ -1,0 +1,201 @@
+"""midas_loss.openstereo pieces that need no OpenStereo tree: config, transforms, the grid
+window, collation, the loss under autocast, the commit check and the stand-ins."""
+
+from __future__ import annotations
+
+import dataclasses
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from midas_loss import mixture_laplacian_ce
+from midas_loss.openstereo import (
+    LOGITS_KEY,
+    MODELS,
+    PINNED_COMMIT,
+    TARGET_KEY,
+    CheckoutError,
+    MidasLoss,
+    check_checkout,
+    check_transforms,
+    midas_config,
+    model_spec,
+    stub_optional_models,
+)
+from midas_loss.openstereo.data import GRID_KEY, crop_window, pad_collate
+from midas_loss.openstereo.upstream import OPTIONAL_TRAINERS
+
+
+def test_config_defaults_lower_case_and_errors() -> None:
+    cfg = midas_config({"cache_dir": "/c", "Estimator": "dme", "HEAD_WEIGHTS": [1, 2, 3]})
+    assert cfg is not None and (cfg.cache_dir, cfg.preset, cfg.estimator) == ("/c", "paper", "dme")
+    assert cfg.head_weights == (1.0, 2.0, 3.0) and cfg.num_slots is None
+    assert midas_config(None) is None
+    with pytest.raises(ValueError, match=r"MIDAS: expected keys among .* got unknown \['CACHE'\]"):
+        midas_config({"CACHE": "/c"})
+    with pytest.raises(ValueError, match=r"MIDAS.CACHE_DIR: expected the target cache folder, got None"):
+        midas_config({"PRESET": "paper"})
+    with pytest.raises(ValueError, match=r"MIDAS.PRESET: expected one of 'paper', 'official', got 'x'"):
+        midas_config({"CACHE_DIR": "/c", "PRESET": "x"})
+    with pytest.raises(ValueError, match=r"MIDAS.SELF_TEST_SIZE: expected \[height, width\]"):
+        midas_config({"CACHE_DIR": "/c", "SELF_TEST_SIZE": 64})
+    with pytest.raises(ValueError, match=r"MODEL.NAME: MIDAS supports PSMNet, GwcNet, MSNet2D, MSNet3D, IGEV"):
+        model_spec("STTR")
+
+
+def test_transforms_that_move_pixels_without_the_target_are_refused() -> None:
+    check_transforms(["RandomCrop", "TransposeImage", "ToTensor", "NormalizeImage", "StereoColorJitter"])
+    with pytest.raises(ValueError, match=r"RandomFlip \(flips the images and the disparity only\)"):
+        check_transforms(["RandomCrop", "RandomFlip"])
+    with pytest.raises(ValueError, match=r"MyWarp \(is not known to keep"):
+        check_transforms(["MyWarp"])
+
+
+def test_crop_window_reads_the_grid_and_catches_moves() -> None:
+    rows, cols = np.meshgrid(np.arange(10), np.arange(20), indexing="ij")
+    grid = np.stack((rows, cols), -1)[3:7, 5:13]
+    assert crop_window(torch.from_numpy(grid).float(), (4, 8)) == (3, 5, 4, 8)
+    with pytest.raises(RuntimeError, match=r"flipped, scaled or padded"):
+        crop_window(grid[:, ::-1], (4, 8))
+    with pytest.raises(RuntimeError, match=rf"{GRID_KEY}: expected the disparity's window \(5, 8, 2\)"):
+        crop_window(grid, (5, 8))
+
+
+def test_collate_pads_targets_to_one_k() -> None:
+    seen = []
+
+    def upstream(batch: list[dict], concat_dataset: object = None) -> list[dict]:
+        seen.append(concat_dataset)
+        return torch.utils.data.default_collate(batch)
+
+    a, b = torch.rand(1, 3, 2, 2), torch.rand(3, 3, 2, 2)
+    out = pad_collate(upstream)([{TARGET_KEY: a}, {TARGET_KEY: b}], concat_dataset="ds")
+    assert out[TARGET_KEY].shape == (2, 3, 3, 2, 2) and seen == ["ds"]
+    torch.testing.assert_close(out[TARGET_KEY][0, 1:], torch.tensor([0.0, 0.0, 1.0]).view(1, 3, 1, 1).expand(2, 3, 2, 2))
+
+
+def _batch(b: int = 2, d: int = 16, h: int = 8, w: int = 8) -> tuple[torch.Tensor, torch.Tensor]:
+    g = torch.Generator().manual_seed(0)
+    disp = 1 + torch.rand(b, h, w, generator=g) * (d - 3)
+    target = torch.zeros(b, 2, 3, h, w)
+    target[:, :, 2] = 1.0
+    target[:, 0, 0], target[:, 0, 1] = 1.0, disp
+    return disp, target
+
+
+@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])
+def test_loss_is_float32_and_finite_under_autocast(dtype: torch.dtype) -> None:
+    spec = MODELS["GwcNet"]
+    cfg = midas_config({"CACHE_DIR": "/c"})
+    disp, target = _batch()
+    # logits far outside what a float16 softmax survives
+    logits = [(torch.randn(2, 16, 8, 8) * 3e3).requires_grad_() for _ in range(4)]
+    preds = {LOGITS_KEY: [lg.to(dtype) for lg in logits], "disp_preds": [disp.clone().requires_grad_() for _ in range(4)]}
+    loss_fn = MidasLoss(spec, cfg, 16, upstream=lambda p, d: pytest.fail("no kept terms for GwcNet"))
+    with torch.autocast("cpu", dtype=dtype):
+        loss, info = loss_fn(preds, {"disp": disp, TARGET_KEY: target})
+    assert loss.dtype == torch.float32 and torch.isfinite(loss)
+    loss.backward()
+    assert all(torch.isfinite(lg.grad).all() and lg.grad.abs().sum() > 0 for lg in logits)
+    ref = mixture_laplacian_ce([lg.detach().to(dtype).double() for lg in logits], target.double(), disp.double(),
+                               (disp < 16) & (disp > 0), weights=spec.weights, from_logits=True)
+    assert abs(float(loss.detach()) - float(ref)) < 1e-3 * max(1.0, abs(float(ref)))
+    assert info["scalar/train/loss_midas"] == pytest.approx(float(loss.detach()), rel=1e-6)
+
+
+def test_igev_loss_keeps_the_gru_terms_and_pools_the_target() -> None:
+    spec = MODELS["IGEV"]
+    disp, target = _batch(h=16, w=16)
+    calls = []
+
+    def upstream(preds: dict, data: dict) -> tuple[torch.Tensor, dict]:
+        calls.append(preds)
+        init_term = (preds["init_disp"][:, 0] - data["disp"]).abs().sum()  # 0 when replaced
+        return init_term + preds["disp_preds"][0].sum() * 0 + 2.5, {"scalar/train/loss_disp": 0.0}
+
+    init = torch.rand(2, 1, 16, 16, requires_grad=True)
+    logits = torch.randn(2, 4, 4, 4, requires_grad=True)
+    loss_fn = MidasLoss(spec, midas_config({"CACHE_DIR": "/c"}), 16, upstream)
+    loss, _ = loss_fn({LOGITS_KEY: [logits], "init_disp": init, "disp_preds": [init * 2]}, {"disp": disp, TARGET_KEY: target})
+    assert LOGITS_KEY not in calls[0] and calls[0]["init_disp"].shape == (2, 1, 16, 16)
+    from midas_loss import downsample_target
+
+    coarse = downsample_target(target, 16, valid_mask=(disp > 0) & (disp < 16))
+    ce = mixture_laplacian_ce(logits.detach(), coarse, from_logits=True)
+    assert float(loss.detach()) == pytest.approx(float(ce) + 2.5, rel=1e-5)
+    loss.backward()
+    assert init.grad is not None and float(init.grad.abs().sum()) == 0.0  # in the graph, weight 0
+    with pytest.raises(ValueError, match=r"MIDAS.PRESET: IGEV is supervised at 1/4 resolution"):
+        MidasLoss(spec, midas_config({"CACHE_DIR": "/c", "PRESET": "official"}), 16, upstream)
+    with pytest.raises(ValueError, match=r"MIDAS.HEAD_WEIGHTS: expected 1 weights for IGEV"):
+        MidasLoss(spec, midas_config({"CACHE_DIR": "/c", "HEAD_WEIGHTS": [1, 1]}), 16, upstream)
+
+
+def test_loss_refuses_a_forward_without_heads() -> None:
+    loss_fn = MidasLoss(MODELS["PSMNet"], midas_config({"CACHE_DIR": "/c"}), 16, upstream=None)  # type: ignore[arg-type]
+    with pytest.raises(RuntimeError, match=r"expected 3 captured heads in the output under 'midas_logits', got none"):
+        loss_fn({"train_preds": []}, {"disp": torch.zeros(1, 2, 2)})
+
+
+def _git_tree(path: Path) -> str:
+    for m in ("stereo/modeling/__init__.py", "stereo/datasets/__init__.py", "tools/train.py"):
+        (path / m).parent.mkdir(parents=True, exist_ok=True)
+        (path / m).write_text("")
+    git = ["git", "-C", str(path), "-c", "user.name=t", "-c", "user.email=t@t"]
+    subprocess.run([*git, "init", "-q"], check=True)
+    subprocess.run([*git, "add", "."], check=True)
+    subprocess.run([*git, "commit", "-qm", "x"], check=True)
+    return subprocess.run([*git, "rev-parse", "HEAD"], check=True, capture_output=True, text=True).stdout.strip()
+
+
+def test_commit_check(tmp_path: Path) -> None:
+    sha = _git_tree(tmp_path / "os")
+    with pytest.raises(CheckoutError, match=rf"expected OpenStereo at {PINNED_COMMIT}, .* is at {sha}"):
+        check_checkout(tmp_path / "os")
+    assert check_checkout(tmp_path / "os", force=True) == sha
+    (tmp_path / "bare" / "stereo").mkdir(parents=True)
+    with pytest.raises(CheckoutError, match=r"lacks stereo/modeling/__init__.py"):
+        check_checkout(tmp_path / "bare", force=True)
+
+
+def test_stand_ins_raise_when_used(monkeypatch: pytest.MonkeyPatch) -> None:
+    for name in OPTIONAL_TRAINERS:
+        monkeypatch.delitem(sys.modules, name, raising=False)
+    assert stub_optional_models() == list(OPTIONAL_TRAINERS)
+    assert stub_optional_models() == []
+    with pytest.raises(RuntimeError, match=r"--midas_no_stubs"):
+        sys.modules[OPTIONAL_TRAINERS[0]].Trainer()
+    for name in OPTIONAL_TRAINERS:
+        monkeypatch.delitem(sys.modules, name)
+
+
+def test_specs_are_consistent() -> None:
+    for name, spec in MODELS.items():
+        assert spec.name == name and spec.heads == len(spec.weights)
+    assert [n for n, s in MODELS.items() if not s.member] == ["IGEV"]
+    assert dataclasses.replace(MODELS["IGEV"]).num_bins(192) == 48
+
+
+def test_old_timm_gets_a_layers_alias(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from midas_loss.openstereo.upstream import alias_timm_layers
+
+    (tmp_path / "timm" / "models").mkdir(parents=True)
+    (tmp_path / "timm" / "__init__.py").write_text("")
+    (tmp_path / "timm" / "models" / "__init__.py").write_text("")
+    (tmp_path / "timm" / "models" / "layers.py").write_text("class DropPath:\n    pass\n")
+    for name in [n for n in sys.modules if n.split(".")[0] == "timm"]:
+        monkeypatch.delitem(sys.modules, name)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    try:
+        assert alias_timm_layers() is True
+        from timm.layers import DropPath  # what stereo/modeling/__init__.py imports
+
+        assert DropPath.__module__ == "timm.models.layers"
+        assert alias_timm_layers() is False  # once
+    finally:
+        for name in [n for n in sys.modules if n.split(".")[0] == "timm"]:
+            del sys.modules[name]

@@ -1,0 +1,204 @@
+"""Opt-in: midas_loss.openstereo against a real OpenStereo checkout at the pinned commit.
+
+Set ``MIDAS_OPENSTEREO`` to a checkout of XiandaGuo/OpenStereo at
+23d71c92e33ad1f80dfc42bf29f5c6a914d38769 and run in a venv where it imports on the CPU
+(``scripts/openstereo_venv.sh`` builds one: torch 2.14.1, torchvision 0.29.1, OpenStereo's
+requirements)::
+
+    MIDAS_OPENSTEREO=/src/OpenStereo /tmp/os-venv/bin/python -m pytest tests/test_openstereo_upstream.py
+
+For each supported model, on the CPU with tiny inputs and OpenStereo's own SceneFlow config
+(shrunk), one training step with ``MIDAS:`` and one without; without it the loss must equal
+the model's own ``get_loss`` on the same weights and batch. Then a 2-process gloo DDP run of
+one step through ``torchrun -m midas_loss.openstereo.train``. Skipped without the variable.
+"""
+
+from __future__ import annotations
+
+import importlib
+import logging
+import os
+import subprocess
+import sys
+import types
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import _openstereo as T
+import pytest
+import torch
+import yaml
+
+from midas_loss.openstereo import PINNED_COMMIT, TARGET_KEY, check_checkout
+from midas_loss.openstereo.train import prepare
+
+CHECKOUT = os.environ.get("MIDAS_OPENSTEREO")
+pytestmark = pytest.mark.skipif(not CHECKOUT, reason="set MIDAS_OPENSTEREO to an OpenStereo checkout")
+
+#: name -> (upstream config, image size, crop, MAX_DISP, batch)
+CASES: dict[str, tuple[str, tuple[int, int], tuple[int, int], int, int]] = {
+    "PSMNet": ("cfgs/psmnet/psmnet_sceneflow.yaml", (264, 520), (256, 512), 16, 1),  # SPP pools 64x64 at 1/4
+    "GwcNet": ("cfgs/gwcnet/gwcnet_sceneflow.yaml", (72, 136), (64, 128), 32, 2),
+    "MSNet2D": ("cfgs/msnet/msnet2d_sceneflow.yaml", (72, 264), (64, 256), 32, 2),  # 48 shifts at 1/4
+    "MSNet3D": ("cfgs/msnet/msnet3d_sceneflow.yaml", (72, 136), (64, 128), 32, 2),
+    "IGEV": ("cfgs/igev/igev_sceneflow_amp.yaml", (72, 136), (64, 128), 32, 2),
+}
+
+
+@pytest.fixture(scope="module")
+def checkout() -> Path:
+    root = Path(CHECKOUT or "").resolve()
+    assert check_checkout(root) == PINNED_COMMIT
+    return root
+
+
+@pytest.fixture()
+def tree(checkout: Path, monkeypatch: pytest.MonkeyPatch) -> Iterator[Path]:
+    T.use_tree(checkout)
+    monkeypatch.chdir(checkout)
+    import timm
+
+    real = timm.create_model  # IGEV asks for ImageNet weights from a hub: none offline
+    monkeypatch.setattr(timm, "create_model", lambda *a, **k: real(*a, **{**k, "pretrained": False}))
+    yield checkout
+    T.leave_tree(checkout)
+
+
+def _config(checkout: Path, tmp: Path, name: str, root: Path, midas: dict[str, Any] | None) -> Path:
+    src, _, crop, max_disp, batch = CASES[name]
+    cfg = yaml.safe_load((checkout / src).read_text())
+    info = cfg["DATA_CONFIG"]["DATA_INFOS"][0]
+    info["DATA_SPLIT"] = {k: str(root / T.SPLIT) for k in ("TRAINING", "EVALUATING", "TESTING")}
+    tr = cfg["DATA_CONFIG"]["DATA_TRANSFORM"]
+    for t in tr["TRAINING"]:
+        if t["NAME"] == "RandomCrop":
+            t["SIZE"] = list(crop)
+    tr["EVALUATING"] = [{"NAME": "RandomCrop", "SIZE": list(crop)}, *[t for t in tr["TRAINING"] if t["NAME"] != "RandomCrop"]]
+    cfg["MODEL"]["MAX_DISP"] = max_disp
+    cfg["EVALUATOR"]["MAX_DISP"] = max_disp
+    cfg["EVALUATOR"]["BATCH_SIZE_PER_GPU"] = 1
+    if name == "IGEV":
+        cfg["MODEL"]["TRAIN_ITERS"] = cfg["MODEL"]["VALID_ITERS"] = 2
+    opt = cfg["OPTIMIZATION"]
+    opt.update(BATCH_SIZE_PER_GPU=batch, SYNC_BN=False, AMP=False, NUM_EPOCHS=1, MAX_ITER=1)
+    cfg["TRAINER"].update(TRAIN_VISUALIZATION=False, EVAL_VISUALIZATION=False, LOGGER_ITER_INTERVAL=1)
+    if midas is not None:
+        cfg["MIDAS"] = midas
+    out = tmp / f"{name}_{'midas' if midas else 'upstream'}.yaml"
+    out.write_text(yaml.safe_dump(cfg))
+    return out
+
+
+def _data(tmp: Path, name: str) -> tuple[Path, Path]:
+    _, size, _, max_disp, _ = CASES[name]
+    root = tmp / "SceneFlow"
+    lines = T.write_sceneflow(root, n=2, size=size, shift=2)
+    T.write_cache(tmp / "cache", root, lines, max_disp)
+    return root, tmp / "cache"
+
+
+def _trainer(checkout: Path, cfg: Path, root: Path) -> Any:
+    prepare(str(checkout), str(cfg), cpu=True, data_paths={"SceneFlowDataset": str(root)})
+    from easydict import EasyDict
+    from stereo.modeling import build_trainer
+    from stereo.utils import common_utils
+
+    cfgs = EasyDict(common_utils.config_loader(str(cfg)))
+    for info in cfgs.DATA_CONFIG.DATA_INFOS:
+        info.DATA_PATH = str(root)
+    args = types.SimpleNamespace(dist_mode=False, workers=0, pin_memory=False, run_mode="train")
+    return build_trainer(args, cfgs, 0, 0, logging.getLogger("openstereo"), None)
+
+
+def _step(trainer: Any) -> tuple[dict, torch.Tensor]:
+    import tqdm
+
+    model = trainer.model
+    real, seen = model.get_loss, []
+
+    def spy(preds: dict, data: dict) -> Any:
+        loss, info = real(preds, data)
+        seen.append(({k: v.detach().clone() if torch.is_tensor(v) else v for k, v in data.items()}, loss.detach()))
+        return loss, info
+
+    model.get_loss = spy
+    trainer.train(0, tqdm.trange(0, 1, disable=True))
+    (batch, loss), = seen
+    return batch, loss
+
+
+def _upstream(trainer: Any, name: str, state: dict, batch: dict) -> tuple[float, set[str]]:
+    """Upstream's own model and get_loss on ``state`` and ``batch``: the loss and the
+    parameters left without a gradient."""
+    import importlib
+
+    from stereo.utils.common_utils import freeze_bn
+
+    from midas_loss.openstereo.models import MODELS
+
+    net = importlib.import_module(MODELS[name].trainer_module).__all__[name](trainer.cfgs.MODEL)
+    net.load_state_dict(state)
+    net.train()
+    if trainer.cfgs.OPTIMIZATION.get("FREEZE_BN", False):
+        freeze_bn(net)  # as TrainerTemplate.train does
+    data = {k: v for k, v in batch.items() if k != TARGET_KEY}
+    loss, _ = net.get_loss(net(dict(data)), data)
+    loss.backward()
+    return float(loss.detach()), {n for n, p in net.named_parameters() if p.requires_grad and p.grad is None}
+
+
+@pytest.mark.parametrize("name", list(CASES))
+def test_one_step_with_midas(tree: Path, tmp_path: Path, name: str) -> None:
+    root, cache = _data(tmp_path, name)
+    trainer = _trainer(tree, _config(tree, tmp_path, name, root, {"CACHE_DIR": str(cache)}), root)
+    assert type(trainer).__name__.startswith("Midas")
+    state = {k: v.clone() for k, v in trainer.model.state_dict().items()}
+    batch, loss = _step(trainer)
+    assert torch.isfinite(loss) and float(loss) > 0
+    torch.testing.assert_close(batch[TARGET_KEY][:, 0, 1], batch["disp"], atol=0.01, rtol=0)  # aligned crops
+    params = dict(trainer.model.named_parameters())
+    assert all(torch.isfinite(p.grad).all() for p in params.values() if p.grad is not None)
+    # every parameter upstream's loss reaches gets a gradient (DDP without unused parameters)
+    _, unused = _upstream(trainer, name, state, batch)
+    assert {n for n, p in params.items() if p.requires_grad and p.grad is None} == unused
+
+
+@pytest.mark.parametrize("name", list(CASES))
+def test_one_step_without_midas_is_upstream(tree: Path, tmp_path: Path, name: str) -> None:
+    root, _ = _data(tmp_path, name)
+    trainer = _trainer(tree, _config(tree, tmp_path, name, root, None), root)
+    base = type(trainer).midas_base  # only the CPU placement is ours
+    assert base.__module__ == importlib.import_module("midas_loss.openstereo.models").MODELS[name].trainer_module
+    state = {k: v.clone() for k, v in trainer.model.state_dict().items()}
+    batch, loss = _step(trainer)
+    assert TARGET_KEY not in batch
+    ref, _ = _upstream(trainer, name, state, batch)
+    assert float(loss) == pytest.approx(ref, rel=1e-6, abs=1e-6)
+
+
+def test_two_process_gloo_ddp_step(checkout: Path, tmp_path: Path) -> None:
+    root, cache = _data(tmp_path, "GwcNet")
+    cfg = _config(checkout, tmp_path, "GwcNet", root, {"CACHE_DIR": str(cache), "ESTIMATOR": "dme"})
+    data = yaml.safe_load(cfg.read_text())
+    data["OPTIMIZATION"]["BATCH_SIZE_PER_GPU"] = 1
+    cfg.write_text(yaml.safe_dump(data))
+    repo = str(Path(__file__).resolve().parent.parent)
+    proc = subprocess.run(
+        [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
+         "-m", "midas_loss.openstereo.train", "--dist_mode", "--midas_cpu",
+         "--midas_data_path", f"SceneFlowDataset={root}", "--cfg_file", str(cfg),
+         # extra_tag debug: tools/train.py's "already an exp with this name" check races
+         # between ranks (rank 0 creates the folder the other rank then finds)
+         "--save_root_dir", str(tmp_path / "out"), "--extra_tag", "debug", "--workers", "0"],
+        cwd=checkout, capture_output=True, text=True, timeout=900,
+        env={**T.env_with_path(repo), "OMP_NUM_THREADS": "1"},
+    )
+    log = proc.stdout[-4000:] + proc.stderr[-4000:]
+    assert proc.returncode == 0, log
+    registered = next(line for line in proc.stdout.splitlines() if "registered" in line)
+    assert "stereo.modeling:GwcNet" in registered and "stereo.datasets:SceneFlowDataset" in registered, log
+    ckpts = list((tmp_path / "out").rglob("checkpoint_epoch_0.pth"))
+    assert len(ckpts) == 1, log
+    logs = "".join(p.read_text() for p in (tmp_path / "out").rglob("train_*.log"))
+    assert "Loss:" in logs and "metrics" in logs, logs[-3000:]
