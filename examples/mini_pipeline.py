@@ -2,6 +2,7 @@
 
     python examples/mini_pipeline.py            # default configuration
     python examples/mini_pipeline.py --quick    # a short run (running times: docs/mini_pipeline.md)
+    python examples/mini_pipeline.py --study    # the paired study: 6 arms x 5 seeds, study.md
     python examples/mini_pipeline.py --help     # seeds, steps, workers, ...
 
 The same as ``midas-loss demo``; the code is :mod:`midas_loss.toy.pipeline`. Needs the

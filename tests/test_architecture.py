@@ -83,6 +83,7 @@ CLI_OPTIONS = {
         "--seeds": None,
         "--smoke": False,
         "--steps": None,
+        "--study": False,
         "--train-pairs": None,
         "--width": None,
         "--workers": None,

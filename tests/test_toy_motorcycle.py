@@ -54,8 +54,8 @@ def test_halve_validation() -> None:
         halve_stereo_pair(img, img, torch.rand(4, 4), max_spread=-1.0)
     with pytest.raises(ValueError, match="left: expected at least 2x2 pixels"):
         halve_stereo_pair(torch.rand(3, 1, 4), torch.rand(3, 1, 4), torch.rand(1, 4))
-    with pytest.raises(ValueError, match="resolution: expected one of 'full', 'half'"):
-        load_motorcycle("quarter")  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="resolution: expected one of 'full', 'half', 'quarter'"):
+        load_motorcycle("eighth")  # type: ignore[arg-type]
 
 
 def test_missing_skimage_message(monkeypatch) -> None:

@@ -1,18 +1,22 @@
 """``midas-loss demo``: the command line of the toy mini-pipeline (:mod:`midas_loss.toy`).
 
-Also ``python examples/mini_pipeline.py [options]``.
+Also ``python examples/mini_pipeline.py [options]``. ``--study`` runs the same pipeline with
+the study's configuration (every arm of :data:`midas_loss.toy.config.STUDY_ARMS` x 5 seeds)
+and writes the paired statistics against LaplacianCE (``study.md``).
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import shlex
 import sys
 from collections.abc import Sequence
 from dataclasses import replace
+from pathlib import Path
 from typing import Any
 
-from ..toy.config import METHODS, PRESETS, DemoConfig
+from ..toy.config import LABELS, PRESETS, DemoConfig
 from ..toy.pipeline import run_pipeline
 from .options import add_shared_options
 
@@ -26,6 +30,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     g = p.add_mutually_exclusive_group()
     g.add_argument("--quick", action="store_true", help="the <= 2 minute configuration")
     g.add_argument("--smoke", action="store_true", help="a few seconds: checks that it runs (CI)")
+    g.add_argument(
+        "--study",
+        action="store_true",
+        help="the paired study (<= 90 minutes on 2 idle cores): 6 arms x 5 seeds, "
+        "differences to LaplacianCE with 95%% t-intervals in study.md",
+    )
     p.add_argument("--out", default=None, help=f"output folder (default {d.out!r})")
     p.add_argument(
         "--seeds",
@@ -33,7 +43,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
         nargs="+",
         default=None,
         metavar="S",
-        help=f"student seeds (default {list(d.seeds)})",
+        help=f"student seeds (default {list(d.seeds)}; --study: "
+        f"{list(PRESETS['study'].seeds)})",
     )
     p.add_argument("--steps", type=int, default=None, help=f"steps per student (default {d.steps})")
     p.add_argument(
@@ -51,7 +62,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
         help=f"steps per ensemble member (default {d.member_steps})",
     )
     p.add_argument("--member-archs", nargs="+", choices=("gwc", "concat"), default=None)
-    p.add_argument("--methods", nargs="+", choices=tuple(METHODS), default=None)
+    p.add_argument("--methods", nargs="+", choices=tuple(LABELS), default=None)
     p.add_argument("--train-pairs", type=int, default=None, help=f"default {d.train_pairs}")
     p.add_argument("--batch-size", type=int, default=None, help=f"default {d.batch_size}")
     p.add_argument(
@@ -79,6 +90,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
 def config_from_args(args: argparse.Namespace) -> DemoConfig:
     """The :class:`DemoConfig` that parsed arguments of :func:`add_arguments` describe."""
     preset = "smoke" if args.smoke else "quick" if args.quick else "default"
+    if args.study:
+        preset = "study"
     cfg = PRESETS[preset]
     kw: dict[str, Any] = {}
     for name in (
@@ -106,14 +119,23 @@ def config_from_args(args: argparse.Namespace) -> DemoConfig:
     return replace(cfg, **kw)
 
 
-def run_from_args(args: argparse.Namespace) -> int:
-    """Run the pipeline for parsed arguments; returns the exit status."""
+def run_from_args(args: argparse.Namespace, argv: Sequence[str] | None = None) -> int:
+    """Run the pipeline for parsed arguments; returns the exit status.
+
+    Args:
+        args: The parsed arguments.
+        argv: The arguments they were parsed from, recorded as the run's command (default:
+            this process's ``sys.argv``).
+    """
     try:
         cfg = config_from_args(args)
     except (TypeError, ValueError) as e:
         print(f"midas-loss demo: error: {e}", file=sys.stderr)
         return 2
-    run_pipeline(cfg, dry_run=args.dry_run)
+    name = Path(sys.argv[0]).name if sys.argv and sys.argv[0] else "midas-loss"
+    prog = "python -m midas_loss" if name == "__main__.py" else name
+    rest = list(sys.argv[1:] if argv is None else argv)
+    run_pipeline(cfg, dry_run=args.dry_run, command=shlex.join([prog, *rest]))
     return 0
 
 
@@ -125,4 +147,4 @@ def main(argv: Sequence[str] | None = None) -> int:
         "midas-loss generate, students, evaluation on Middlebury Motorcycle.",
     )
     add_arguments(parser)
-    return run_from_args(parser.parse_args(argv))
+    return run_from_args(parser.parse_args(argv), argv)

@@ -1,24 +1,113 @@
 """Settings of the toy mini-pipeline: :class:`DemoConfig`, its named :data:`PRESETS`, the student
-:data:`METHODS` and the evaluation thresholds.
+methods (:data:`METHODS`, the study's :data:`ABLATIONS`, all of them in :data:`LABELS`), the
+target caches the MIDAS methods train on (:data:`TARGETS`) and the evaluation thresholds.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Literal
 
 from ..core.checks import check_choice, check_number
 
-__all__ = ["METHODS", "PRESETS", "THRESHOLDS", "DemoConfig", "Method"]
+__all__ = [
+    "ABLATIONS",
+    "LABELS",
+    "METHODS",
+    "PRESETS",
+    "STUDY_ARMS",
+    "TARGETS",
+    "THRESHOLDS",
+    "DemoConfig",
+    "Method",
+    "TargetSpec",
+    "two_members",
+]
 
-Method = Literal["smooth_l1", "laplacian_ce", "midas", "midas_no_filter"]
+Method = Literal[
+    "smooth_l1", "laplacian_ce", "midas", "midas_no_filter", "midas_official", "midas_two"
+]
 
-#: The student training methods and their table labels.
+#: The student training methods of the mini-pipeline (its default) and their table labels.
 METHODS: dict[str, str] = {
     "smooth_l1": "smooth-L1 on soft-argmin",
     "laplacian_ce": "LaplacianCE (uni-modal)",
     "midas": "MIDAS",
     "midas_no_filter": "MIDAS w/o filtering",
+}
+
+#: The study's further arms: the official preset and the ensemble-size ablation.
+ABLATIONS: dict[str, str] = {
+    "midas_official": "MIDAS (official preset)",
+    "midas_two": "MIDAS (2-member ensemble)",
+}
+
+#: Every method a student can be trained with, and its label.
+LABELS: dict[str, str] = {**METHODS, **ABLATIONS}
+
+#: The arms of the study (``--study``), in table order; LaplacianCE is the baseline.
+STUDY_ARMS: tuple[str, ...] = (
+    "smooth_l1",
+    "laplacian_ce",
+    "midas",
+    "midas_official",
+    "midas_no_filter",
+    "midas_two",
+)
+
+
+@dataclass(frozen=True)
+class TargetSpec:
+    """How the targets of a MIDAS method are made and trained on.
+
+    Attributes:
+        cache: Folder of the targets under the output folder.
+        args: Further ``midas-loss generate`` arguments.
+        members: ``"all"``: the whole ensemble; ``"two"``: two of its members
+            (:func:`two_members`).
+        preset: The loss's preset (``MixtureLaplacianCE(preset=...)``).
+    """
+
+    cache: str
+    args: tuple[str, ...] = ()
+    members: Literal["all", "two"] = "all"
+    preset: Literal["paper", "official"] = "paper"
+
+
+def two_members(archs: Sequence[str], seeds: Sequence[int]) -> list[tuple[str, int]]:
+    """The (architecture, seed) of the 2-member ensemble of the ensemble-size ablation.
+
+    With several architectures: the first seed of the first two (one member of each, like the
+    full ensemble's mix of architectures); with one: its first two seeds.
+
+    Args:
+        archs: The ensemble's architectures (``DemoConfig.member_archs``).
+        seeds: Its seeds per architecture (``DemoConfig.member_seeds``).
+
+    Returns:
+        Two (architecture, seed) pairs.
+
+    Raises:
+        ValueError: The ensemble has fewer than 3 members (then nothing is left out).
+    """
+    if len(archs) * len(seeds) < 3:
+        raise ValueError(
+            "member_archs, member_seeds: a 2-member sub-ensemble expected an ensemble of at "
+            f"least 3 members, got {len(archs)} x {len(seeds)}"
+        )
+    if len(archs) >= 2:
+        return [(archs[0], seeds[0]), (archs[1], seeds[0])]
+    return [(archs[0], seeds[0]), (archs[0], seeds[1])]
+
+
+#: The target caches of the MIDAS methods. ``--min-pts 1`` is exactly ``--keep-noise`` at the
+#: default ``min_pts = 2`` (tests/test_examples.py::test_min_pts_one_is_no_filtering).
+TARGETS: dict[str, TargetSpec] = {
+    "midas": TargetSpec("cache_midas"),
+    "midas_no_filter": TargetSpec("cache_no_filter", ("--min-pts", "1")),
+    "midas_official": TargetSpec("cache_official", ("--preset", "official"), preset="official"),
+    "midas_two": TargetSpec("cache_two", members="two"),
 }
 
 #: Bad-pixel thresholds (px) of the evaluation.
@@ -41,8 +130,9 @@ class DemoConfig:
         member_steps: Training steps of each member.
         net_width: Feature width of every network (32: ~150k parameters).
         student_arch: Architecture of the students.
-        methods: Student methods (keys of :data:`METHODS`).
-        seeds: Student seeds (one student per method and seed).
+        methods: Student methods (keys of :data:`LABELS`).
+        seeds: Student seeds (one student per method and seed; for a given seed every method
+            starts from the same weights and sees the same batches in the same order).
         steps: Training steps of each student.
         batch_size: Training batch size.
         lr: Peak learning rate (Adam, linear warm-up over 5 % of the steps, cosine decay).
@@ -50,6 +140,11 @@ class DemoConfig:
         threads: Torch threads per worker.
         full_resolution: Also evaluate at full resolution.
         full_bins: D of the full-resolution evaluation (Motorcycle reaches ~60 px).
+        eval_scale: The main evaluation's resolution, with D = ``num_bins``: ``"half"``
+            (250x370) or ``"quarter"`` (125x185, for fast tests).
+        study: Also write the paired statistics against LaplacianCE (``study.md``, the
+            ``"study"`` entry of ``results.json``, ``figures/study_*.png``); needs
+            ``"laplacian_ce"`` and another method, and at least 2 seeds.
         figures: Write PNG figures (needs matplotlib).
         progress: Show progress bars (tqdm) or periodic lines.
     """
@@ -74,6 +169,8 @@ class DemoConfig:
     threads: int = 1
     full_resolution: bool = True
     full_bins: int = 64
+    eval_scale: Literal["half", "quarter"] = "half"
+    study: bool = False
     figures: bool = True
     progress: bool = True
 
@@ -110,7 +207,22 @@ class DemoConfig:
         if not self.methods or not self.seeds:
             raise ValueError("methods, seeds: expected at least one each")
         for i, m in enumerate(self.methods):
-            check_choice(f"methods[{i}]", m, tuple(METHODS))
+            check_choice(f"methods[{i}]", m, tuple(LABELS))
+        if len(set(self.methods)) != len(self.methods):
+            raise ValueError(f"methods: expected distinct methods, got {self.methods}")
+        check_choice("eval_scale", self.eval_scale, ("half", "quarter"))
+        if "midas_two" in self.methods:
+            two_members(self.member_archs, self.member_seeds)
+        if self.study:
+            if "laplacian_ce" not in self.methods or len(self.methods) < 2:
+                raise ValueError(
+                    "methods: study=True expected 'laplacian_ce' (the baseline) and at least "
+                    f"one other method, got {self.methods}"
+                )
+            if len(self.seeds) < 2:
+                raise ValueError(
+                    f"seeds: study=True expected at least 2 seeds (a t-interval), got {self.seeds}"
+                )
         for name in ("member_seeds", "seeds"):
             vals = getattr(self, name)
             if len(set(vals)) != len(vals) or any(int(s) != s or s < 0 for s in vals):
@@ -122,9 +234,12 @@ class DemoConfig:
 
 
 #: Named configurations: ``default`` (the full run), ``quick`` (fewer pairs, steps and seeds,
-#: half resolution only) and ``smoke`` (the CI test). Running times: docs/mini_pipeline.md.
+#: half resolution only), ``smoke`` (the CI test) and ``study`` (the paired study: the
+#: default's data, ensemble and training, every arm of :data:`STUDY_ARMS` x 5 seeds, sized for
+#: <= 90 minutes on an idle 2-core machine). Running times: docs/mini_pipeline.md.
 PRESETS: dict[str, DemoConfig] = {
     "default": DemoConfig(),
+    "study": DemoConfig(out="midas_study", methods=STUDY_ARMS, seeds=(0, 1, 2, 3, 4), study=True),
     "quick": DemoConfig(
         train_pairs=48,
         member_seeds=(0,),

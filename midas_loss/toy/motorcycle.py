@@ -99,14 +99,15 @@ def halve_stereo_pair(
 
 
 def load_motorcycle(
-    resolution: Literal["full", "half"] = "full", *, max_spread: float | None = 1.0
+    resolution: Literal["full", "half", "quarter"] = "full", *, max_spread: float | None = 1.0
 ) -> StereoPair:
     """The Middlebury 2014 Motorcycle pair bundled with scikit-image.
 
     Args:
-        resolution: ``"full"`` (500x741, as shipped) or ``"half"`` (250x370, see
-            :func:`halve_stereo_pair`).
-        max_spread: Depth-edge rule of the half-resolution disparity (ignored for ``"full"``).
+        resolution: ``"full"`` (500x741, as shipped), ``"half"`` (250x370, see
+            :func:`halve_stereo_pair`) or ``"quarter"`` (125x185: halved twice, each time with
+            ``max_spread``; small enough for fast tests).
+        max_spread: Depth-edge rule of the halved disparity (ignored for ``"full"``).
 
     Returns:
         The pair; disparity ``+inf`` where invalid (no ground truth).
@@ -115,10 +116,10 @@ def load_motorcycle(
         ImportError: scikit-image is not installed (``pip install 'midas-loss[demo]'``).
 
     Shape:
-        - left, right: (3, 500, 741) or (3, 250, 370)
-        - disparity: (500, 741) or (250, 370)
+        - left, right: (3, 500, 741), (3, 250, 370) or (3, 125, 185)
+        - disparity: (500, 741), (250, 370) or (125, 185)
     """
-    check_choice("resolution", resolution, ("full", "half"))
+    check_choice("resolution", resolution, ("full", "half", "quarter"))
     data = _skimage_data()
     left, right, disp = data.stereo_motorcycle()
 
@@ -134,6 +135,8 @@ def load_motorcycle(
     d = np.asarray(disp, dtype=np.float32).copy()
     d[~np.isfinite(d)] = np.inf  # one invalid marker, whatever the scikit-image version uses
     pair = StereoPair(to_tensor(left), to_tensor(right), torch.from_numpy(d))
-    if resolution == "half":
-        return halve_stereo_pair(*pair, max_spread=max_spread)
+    if resolution in ("half", "quarter"):
+        pair = halve_stereo_pair(*pair, max_spread=max_spread)
+    if resolution == "quarter":
+        pair = halve_stereo_pair(*pair, max_spread=max_spread)
     return pair

@@ -8,15 +8,18 @@ Stages (``python examples/mini_pipeline.py`` or ``midas-loss demo``):
    :class:`~midas_loss.toy.TinyStereoNet`) with :class:`~midas_loss.losses.LaplacianCE`.
 3. **targets**: run the real command line, ``python -m midas_loss generate`` (under
    ``torch.distributed.run`` with one process per worker when ``workers > 1``), on the written
-   data set with the trained members: once with the paper preset (MIDAS) and once with
-   ``--min-pts 1``, which for the default ``min_pts = 2`` is exactly MIDAS *without
-   biased-knowledge filtering* (with ``min_pts = 2`` a DBSCAN noise point is a point with no
-   neighbour within the radius; with ``min_pts = 1`` such a point is a cluster of its own,
-   which is what ``drop_noise=False`` keeps; every other cluster is unchanged).
+   data set with the trained members, once per MIDAS method (:data:`~midas_loss.toy.config.TARGETS`):
+   the paper preset (MIDAS) and ``--min-pts 1``, which for the default ``min_pts = 2`` is
+   exactly MIDAS *without biased-knowledge filtering* (with ``min_pts = 2`` a DBSCAN noise
+   point is a point with no neighbour within the radius; with ``min_pts = 1`` such a point is
+   a cluster of its own, which is what ``drop_noise=False`` keeps; every other cluster is
+   unchanged); in the study also ``--preset official`` and the paper preset from a 2-member
+   ensemble (:func:`~midas_loss.toy.config.two_members`).
 4. **students**: train one student per method and seed, from the same initialisation and data
-   order per seed: smooth-L1 on soft-argmin (PSMNet's loss), ``LaplacianCE`` (the uni-modal
-   target), ``MixtureLaplacianCE`` on the MIDAS targets (read back through
-   :class:`~midas_loss.io.StereoTargetDataset`), and the same on the unfiltered targets.
+   order per seed (:func:`student_jobs`): smooth-L1 on soft-argmin (PSMNet's loss),
+   ``LaplacianCE`` (the uni-modal target), ``MixtureLaplacianCE`` on the MIDAS targets (read
+   back through :class:`~midas_loss.io.StereoTargetDataset`), and the same on the other
+   caches (the official preset's with ``MixtureLaplacianCE(preset="official")``).
 5. **evaluation**: every member and student on the real Middlebury 2014 Motorcycle pair that
    scikit-image ships (:func:`~midas_loss.toy.load_motorcycle`), at half resolution with D = 48
    and at full resolution with D = ``full_bins`` (the weights do not depend on D), with
@@ -29,10 +32,12 @@ Networks train side by side in ``workers`` processes with one thread each (on tw
 gives more throughput than one process with two threads). Nothing is tuned on the test image:
 all settings are fixed before it is loaded, and every number that comes out is reported.
 
-Outputs under ``out``: ``data/`` (the training set), ``cache_midas/`` and
-``cache_no_filter/`` (targets), ``checkpoints/``, ``results.json`` (configuration, timings,
-every number per seed), ``table.md`` (the printed tables) and ``figures/*.png`` (disparity and
-error maps, needs matplotlib).
+Outputs under ``out``: ``data/`` (the training set), ``cache_*/`` (targets),
+``checkpoints/``, ``results.json`` (configuration, timings, every number per seed),
+``table.md`` (the printed tables) and ``figures/*.png`` (disparity and error maps, needs
+matplotlib). With ``study=True`` (``--study``) also the paired statistics against
+LaplacianCE (:mod:`~midas_loss.toy.stats`): ``results.json["study"]``, ``study.md`` and
+``figures/study_<resolution>.png`` (:mod:`~midas_loss.toy.study`).
 
 Modules: :mod:`~midas_loss.toy.config` (settings), :mod:`~midas_loss.toy.training` (networks,
 training, evaluation), :mod:`~midas_loss.toy.runner` (worker processes, time estimate, target
@@ -55,7 +60,7 @@ from typing import Any
 import torch
 
 from ..core.progress import Progress
-from .config import METHODS, PRESETS, DemoConfig
+from .config import LABELS, METHODS, PRESETS, TARGETS, DemoConfig, two_members
 from .report import format_tables, jsonable, write_figures
 from .runner import (
     Runner,
@@ -66,9 +71,77 @@ from .runner import (
     run_job,
     write_shard,
 )
+from .stats import compare_arms
+from .study import format_study, write_study_figures
 from .training import constant_rows, load_images
 
-__all__ = ["METHODS", "PRESETS", "DemoConfig", "run_pipeline"]
+__all__ = ["METHODS", "PRESETS", "DemoConfig", "base_job", "run_pipeline", "student_jobs"]
+
+
+def base_job(cfg: DemoConfig, filelist: Path, resolutions: dict[str, int]) -> dict[str, Any]:
+    """The keys that every job of a run shares (:mod:`midas_loss.toy.training`).
+
+    Args:
+        cfg: The settings.
+        filelist: The training file list (its folder is the data root).
+        resolutions: Evaluation resolution -> D.
+
+    Returns:
+        Data, network width, D, optimiser, batch size, evaluation; no target cache.
+    """
+    return {
+        "root": str(filelist.parent),
+        "filelist": str(filelist),
+        "num_bins": cfg.num_bins,
+        "width": cfg.net_width,
+        "lr": cfg.lr,
+        "batch_size": cfg.batch_size,
+        "resolutions": resolutions,
+        "cache": None,
+        "num_slots": None,
+    }
+
+
+def student_jobs(
+    cfg: DemoConfig, out: Path, base: dict[str, Any], slots: dict[str, int]
+) -> list[dict[str, Any]]:
+    """The students' jobs (:mod:`midas_loss.toy.training`), seed by seed, method by method.
+
+    Every method of a seed gets ``init_seed = data_seed = seed``: the same initial weights
+    and the same batches in the same order; only the loss (and its targets) differ.
+
+    Args:
+        cfg: The settings.
+        out: The output folder (checkpoints, target caches).
+        base: The keys every job shares (data, network width, D, optimiser, evaluation).
+        slots: Method -> slots K of its cache (every method of ``cfg.methods`` in
+            :data:`~midas_loss.toy.config.TARGETS`).
+
+    Returns:
+        One job per seed and method.
+    """
+    jobs = []
+    for seed in cfg.seeds:
+        for m in cfg.methods:
+            name = f"{m}-s{seed}"
+            job = dict(
+                base,
+                name=name,
+                arch=cfg.student_arch,
+                method=m,
+                init_seed=seed,
+                data_seed=seed,
+                steps=cfg.steps,
+                checkpoint=str(out / "checkpoints" / f"student_{name}.pt"),
+            )
+            if m in TARGETS:
+                job.update(
+                    cache=str(out / TARGETS[m].cache),
+                    num_slots=slots[m],
+                    loss_preset=TARGETS[m].preset,
+                )
+            jobs.append(job)
+    return jobs
 
 
 def run_pipeline(
@@ -76,6 +149,7 @@ def run_pipeline(
     *,
     log: Callable[[str], None] | None = None,
     dry_run: bool = False,
+    command: str | None = None,
 ) -> dict[str, Any]:
     """Run the whole mini-pipeline (see the module docstring) and write its outputs.
 
@@ -83,6 +157,7 @@ def run_pipeline(
         config: The settings (default :data:`PRESETS` ``["default"]``).
         log: Where messages go (default ``print``).
         dry_run: Only calibrate and print the plan and time estimate.
+        command: The command line that started the run (recorded in the outputs).
 
     Returns:
         Everything ``results.json`` holds: configuration, estimate, stage timings, per-run
@@ -93,7 +168,7 @@ def run_pipeline(
         raise TypeError(f"config: expected a DemoConfig, got {type(cfg).__name__}")
     say = log or (lambda m: print(m, flush=True))
     out = Path(cfg.out).resolve()
-    resolutions = {"half": cfg.num_bins}
+    resolutions = {cfg.eval_scale: cfg.num_bins}
     if cfg.full_resolution:
         resolutions["full"] = cfg.full_bins
     n_members = len(cfg.member_archs) * len(cfg.member_seeds)
@@ -101,7 +176,7 @@ def run_pipeline(
 
     calib = calibrate(cfg)
     est = estimate_seconds(cfg, calib)
-    say(f"midas-loss mini-pipeline -> {out}")
+    say(f"midas-loss {'study' if cfg.study else 'mini-pipeline'} -> {out}")
     say(
         f"  {cfg.train_pairs} toy pairs {cfg.height}x{cfg.width}, D = {cfg.num_bins}; "
         f"ensemble {n_members} x TinyStereoNet(width {cfg.net_width}) "
@@ -155,17 +230,7 @@ def run_pipeline(
                 part.unlink()
         timings["data"] = time.perf_counter() - t0
 
-        base = {
-            "root": str(data),
-            "filelist": str(filelist),
-            "num_bins": cfg.num_bins,
-            "width": cfg.net_width,
-            "lr": cfg.lr,
-            "batch_size": cfg.batch_size,
-            "resolutions": resolutions,
-            "cache": None,
-            "num_slots": None,
-        }
+        base = base_job(cfg, filelist, resolutions)
 
         # 2. ensemble
         t0 = time.perf_counter()
@@ -206,43 +271,36 @@ def run_pipeline(
             f"CHECKPOINTS = {[j['checkpoint'] for j in member_jobs]!r}\n\n\n"
             "def members():\n    return load_members(CHECKPOINTS)\n"
         )
-        caches = {
-            "midas": (out / "cache_midas", []),
-            "midas_no_filter": (out / "cache_no_filter", ["--min-pts", "1"]),
-        }
+        if "midas_two" in cfg.methods:
+            two = [
+                str(out / "checkpoints" / f"member_{a}-s{s}.pt")
+                for a, s in two_members(cfg.member_archs, cfg.member_seeds)
+            ]
+            with open(ens_py, "a") as f:
+                f.write(
+                    f"\n\nTWO = {two!r}  # the 2-member ensemble of the ablation\n\n\n"
+                    "def two_members():\n    return load_members(TWO)\n"
+                )
         slots: dict[str, int] = {}
-        for m, (cache, extra) in caches.items():
-            if m not in cfg.methods:
+        for m in cfg.methods:
+            if m not in TARGETS:
                 continue
-            say(f"3/4 targets ({METHODS[m]}):")
-            generate_targets(cfg, out, filelist, cache, f"{ens_py}:members", extra, say)
+            spec = TARGETS[m]
+            fn = "two_members" if spec.members == "two" else "members"
+            say(f"3/4 targets ({LABELS[m]}):")
+            cache = out / spec.cache
+            generate_targets(cfg, out, filelist, cache, f"{ens_py}:{fn}", list(spec.args), say)
             slots[m] = num_slots(cache)
         timings["targets"] = time.perf_counter() - t0
 
         # 4. students
         t0 = time.perf_counter()
-        student_jobs = []
-        for seed in cfg.seeds:
-            for m in cfg.methods:
-                name = f"{m}-s{seed}"
-                job = dict(
-                    base,
-                    name=name,
-                    arch=cfg.student_arch,
-                    method=m,
-                    init_seed=seed,
-                    data_seed=seed,
-                    steps=cfg.steps,
-                    checkpoint=str(out / "checkpoints" / f"student_{name}.pt"),
-                )
-                if m in caches:
-                    job.update(cache=str(caches[m][0]), num_slots=slots[m])
-                student_jobs.append(job)
+        jobs = student_jobs(cfg, out, base, slots)
         say(f"4/4 students: {n_students} x {cfg.steps} steps, then evaluation on Motorcycle")
         bar = Progress(
             n_students * cfg.steps, "4/4 students", unit="step", enabled=cfg.progress, every=15
         )
-        student_res = runner.map(run_job, [(j,) for j in student_jobs], bar)
+        student_res = runner.map(run_job, [(j,) for j in jobs], bar)
         bar.close()
         timings["students"] = time.perf_counter() - t0
     finally:
@@ -253,6 +311,7 @@ def run_pipeline(
 
     sizes = {res: list(load_motorcycle(res).disparity.shape) for res in resolutions}  # type: ignore[arg-type]
     results: dict[str, Any] = {
+        "command": command,
         "config": asdict(cfg),
         "environment": {
             "python": platform.python_version(),
@@ -283,7 +342,7 @@ def run_pipeline(
                 "scores": r["scores"],
                 "train_seconds": r["train_seconds"],
             }
-            for j, r in zip(student_jobs, student_res, strict=True)
+            for j, r in zip(jobs, student_res, strict=True)
         ],
         "constants": constant_rows(train_disp, resolutions),
     }
@@ -291,6 +350,10 @@ def run_pipeline(
     maps = {r["name"]: r["maps"] for r in member_res + student_res}
     t0 = time.perf_counter()
     results["figures"] = write_figures(results, maps, out, say) if cfg.figures else []
+    if cfg.study:
+        results["study"] = compare_arms(results["students"], list(resolutions))
+        if cfg.figures:
+            results["figures"] += write_study_figures(results, out, say)
     timings["report"] = time.perf_counter() - t0
     timings["total"] = time.perf_counter() - t_start
     results["seconds"] = timings
@@ -300,6 +363,10 @@ def run_pipeline(
     say("")
     say(results["tables"])
     say("cells: mean ± half-range over seeds (EPE in px, >N px in % of pixels with ground truth)")
+    if cfg.study:
+        (out / "study.md").write_text(format_study(results))
+        say("")
+        say((out / "study.md").read_text())
     say(
         "time: "
         + ", ".join(f"{k} {v / 60:.1f} min" for k, v in timings.items())
@@ -307,6 +374,7 @@ def run_pipeline(
     )
     say(
         f"wrote {out / 'results.json'}, {out / 'table.md'}"
+        + (f", {out / 'study.md'}" if cfg.study else "")
         + (
             f", {len(results['figures'])} figures in {out / 'figures'}"
             if results["figures"]

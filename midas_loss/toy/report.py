@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from .config import METHODS, THRESHOLDS
+from .config import LABELS, THRESHOLDS
 
 __all__ = ["format_tables", "jsonable", "write_figures"]
 
@@ -37,7 +37,7 @@ def format_tables(results: dict[str, Any]) -> str:
     for s in results["students"]:
         by_method.setdefault(s["method"], []).append(s)
     for m, runs in by_method.items():
-        groups.append((f"{METHODS[m]} (n={len(runs)})", runs))
+        groups.append((f"{LABELS[m]} (n={len(runs)})", runs))
     for mem in results["members"]:
         groups.append((f"member {mem['name']} (LaplacianCE)", [mem]))
     for name, row in results["constants"].items():
@@ -96,7 +96,7 @@ def write_figures(
     first_seed = results["config"]["seeds"][0]
     rows = [(f"member {m['name']}", m["name"]) for m in results["members"]]
     rows += [
-        (f"{METHODS[s['method']]} (seed {s['seed']})", s["name"])
+        (f"{LABELS[s['method']]} (seed {s['seed']})", s["name"])
         for s in results["students"]
         if s["seed"] == first_seed
     ]

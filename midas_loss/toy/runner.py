@@ -29,7 +29,7 @@ import torch
 
 from ..core.processes import worker_context
 from ..core.progress import Progress
-from .config import DemoConfig
+from .config import TARGETS, DemoConfig, two_members
 from .training import build_net, evaluate_checkpoint, train
 
 __all__ = [
@@ -210,8 +210,10 @@ def estimate_seconds(cfg: DemoConfig, calib: dict[str, float]) -> dict[str, floa
     """Estimated wall seconds per stage from :func:`calibrate`'s measurements.
 
     A cost model: the measured step and forward times, scaled by fixed per-stage constants
-    (seconds per rendered pair and per generated image, evaluation as a multiple of a forward
-    pass, throughput lost per extra busy core) and scheduled greedily on ``cfg.workers``.
+    (seconds per rendered pair, seconds per generated image and member for the target, an
+    evaluation as a multiple of a forward pass, throughput lost per extra busy core) and
+    scheduled greedily on ``cfg.workers``. Each MIDAS method of ``cfg.methods`` generates its
+    own targets (:data:`~midas_loss.toy.config.TARGETS`) with its members' forward passes.
 
     Args:
         cfg: The settings.
@@ -227,15 +229,22 @@ def estimate_seconds(cfg: DemoConfig, calib: dict[str, float]) -> dict[str, floa
         schedule([0.05 * px * cfg.train_pairs / max(1, cfg.workers)] * cfg.workers, cfg.workers)
         * par
     )
-    eval_one = 60 * calib[f"forward_{cfg.student_arch}"] / px * (5 if cfg.full_resolution else 1)
+    eval_px = {"half": 1.0, "quarter": 0.25}[cfg.eval_scale]
+    eval_one = 60 * calib[f"forward_{cfg.student_arch}"] / px * (eval_px + 4 * cfg.full_resolution)
     members = [
         cfg.member_steps * calib[f"step_{a}"] + eval_one
         for a in cfg.member_archs
         for _ in cfg.member_seeds
     ]
-    fwd = sum(calib[f"forward_{a}"] for a in cfg.member_archs) * len(cfg.member_seeds)
-    n_gen = sum(m in ("midas", "midas_no_filter") for m in cfg.methods)
-    gen = n_gen * (cfg.train_pairs * (fwd + 0.1 * px) / cfg.workers * par + 8.0)
+    everyone = [(a, s) for a in cfg.member_archs for s in cfg.member_seeds]
+    gen = 0.0
+    for m in cfg.methods:
+        if m in TARGETS:
+            used = everyone
+            if TARGETS[m].members == "two":
+                used = two_members(cfg.member_archs, cfg.member_seeds)
+            per_image = sum(calib[f"forward_{a}"] for a, _ in used) + 0.025 * px * len(used)
+            gen += cfg.train_pairs * per_image / cfg.workers * par + 8.0
     students = [
         cfg.steps * calib[f"step_{cfg.student_arch}"] * 1.05 + eval_one
         for _ in cfg.methods

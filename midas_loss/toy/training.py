@@ -4,7 +4,13 @@ A *job* is a plain dict (picklable, so it runs in a spawned worker) with the key
 ``arch``, ``width``, ``num_bins``, ``method`` (a key of :data:`~midas_loss.toy.config.METHODS`),
 ``init_seed``, ``data_seed``, ``steps``, ``batch_size``, ``lr``, ``root``, ``filelist``,
 ``cache`` and ``num_slots`` (the target cache of the MIDAS methods, else ``None``),
-``resolutions`` (evaluation name -> D) and ``checkpoint`` (where the weights go).
+``resolutions`` (evaluation name -> D) and ``checkpoint`` (where the weights go); optionally
+``loss_preset`` (``"paper"``, the default, or ``"official"``: the MIDAS loss's preset).
+
+The initial weights depend only on ``arch``, ``width`` and ``init_seed``, the batches only on
+the number of pairs, ``batch_size``, ``steps`` and ``data_seed`` (:func:`batch_order`): jobs
+that share these start from the same weights and see the same batches in the same order,
+whatever their method.
 """
 
 from __future__ import annotations
@@ -12,7 +18,7 @@ from __future__ import annotations
 import math
 import os
 from collections.abc import Callable, Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -20,9 +26,13 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from ..core.masks import valid_disparity
-from .config import THRESHOLDS
+from .config import TARGETS, THRESHOLDS
+
+if TYPE_CHECKING:
+    from .motorcycle import StereoPair
 
 __all__ = [
+    "batch_order",
     "build_net",
     "constant_rows",
     "evaluate_checkpoint",
@@ -35,6 +45,17 @@ __all__ = [
 ]
 
 _DATA_CACHE: dict[str, tuple[Tensor, Tensor, Tensor]] = {}
+_PAIR_CACHE: dict[str, StereoPair] = {}
+
+
+def _motorcycle(resolution: str) -> StereoPair:
+    """:func:`~midas_loss.toy.load_motorcycle` at ``resolution``, read once per process (every
+    network of a run is evaluated on the same pair; nothing writes to it)."""
+    if resolution not in _PAIR_CACHE:
+        from .motorcycle import load_motorcycle
+
+        _PAIR_CACHE[resolution] = load_motorcycle(resolution)  # type: ignore[arg-type]
+    return _PAIR_CACHE[resolution]
 
 
 def build_net(arch: str, width: int, num_bins: int, seed: int | None = None) -> torch.nn.Module:
@@ -117,12 +138,43 @@ def lr_factor(step: int, total: int) -> float:
     return 0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * t))
 
 
-def train(job: dict[str, Any], report: Callable[[str, int], None] | None = None) -> torch.nn.Module:
+def batch_order(n: int, batch_size: int, steps: int, seed: int) -> list[Tensor]:
+    """The training batches: indices into the ``n`` pairs, one tensor per step.
+
+    Epochs are random permutations (``torch.randperm`` from a generator seeded with ``seed``);
+    a batch never spans two epochs (the rest of an epoch that cannot fill a batch is skipped).
+
+    Args:
+        n: Number of training pairs.
+        batch_size: Pairs per batch.
+        steps: Number of batches.
+        seed: The data seed.
+
+    Returns:
+        ``steps`` index tensors of ``min(batch_size, n)`` entries.
+    """
+    gen = torch.Generator().manual_seed(int(seed))
+    order, pos, out = torch.randperm(n, generator=gen), 0, []
+    for _ in range(steps):
+        if pos + batch_size > n:
+            order, pos = torch.randperm(n, generator=gen), 0
+        out.append(order[pos : pos + batch_size])
+        pos += batch_size
+    return out
+
+
+def train(
+    job: dict[str, Any],
+    report: Callable[[str, int], None] | None = None,
+    on_batch: Callable[[int, Tensor, torch.nn.Module], None] | None = None,
+) -> torch.nn.Module:
     """Train the network of a job (see the module docstring) and save its checkpoint.
 
     Args:
         job: The job.
         report: Called with ``(job name, steps done since the last call)`` about 50 times.
+        on_batch: Called with ``(step, batch indices, network)`` before each step's forward
+            pass (at step 0 the network holds its initial weights).
 
     Returns:
         The trained network, in evaluation mode.
@@ -138,7 +190,7 @@ def train(job: dict[str, Any], report: Callable[[str, int], None] | None = None)
     method = job["method"]
     lefts, rights, disps = load_images(job["root"], job["filelist"])
     targets: StereoTargetDataset | None = None
-    if method in ("midas", "midas_no_filter"):
+    if method in TARGETS:
         targets = StereoTargetDataset(
             job["filelist"],
             job["root"],
@@ -149,19 +201,15 @@ def train(job: dict[str, Any], report: Callable[[str, int], None] | None = None)
         )
         if len(targets) != len(disps):
             raise ValueError(f"{job['cache']}: expected {len(disps)} samples, got {len(targets)}")
-        mixture_ce = MixtureLaplacianCE(d, from_logits=True)
+        preset = job.get("loss_preset", "paper")
+        mixture_ce = MixtureLaplacianCE(d, from_logits=True, preset=preset)
     laplace_ce = LaplacianCE(d, from_logits=True)
-    gen = torch.Generator().manual_seed(int(job["data_seed"]))
-    n = len(disps)
-    order = torch.randperm(n, generator=gen)
-    pos = 0
+    batches = batch_order(len(disps), int(job["batch_size"]), int(job["steps"]), job["data_seed"])
     report_every = max(1, job["steps"] // 50)
     reported = 0
-    for step in range(job["steps"]):
-        if pos + job["batch_size"] > n:
-            order, pos = torch.randperm(n, generator=gen), 0
-        idx = order[pos : pos + job["batch_size"]]
-        pos += job["batch_size"]
+    for step, idx in enumerate(batches):
+        if on_batch is not None:
+            on_batch(step, idx, net)
         left = lefts[idx].float().div_(255.0)
         right = rights[idx].float().div_(255.0)
         disp = disps[idx]
@@ -239,12 +287,11 @@ def evaluate_checkpoint(
         ``"<resolution>/<estimator>"``.
     """
     from ..estimators import dme, soft_argmin
-    from .motorcycle import load_motorcycle
 
     out: dict[str, Any] = {}
     maps: dict[str, np.ndarray] = {}
     for res, bins in resolutions.items():
-        pair = load_motorcycle(res)  # type: ignore[arg-type]
+        pair = _motorcycle(res)
         net = load_net(checkpoint, bins)
         prob = net(pair.left[None], pair.right[None])
         preds = {"soft_argmin": soft_argmin(prob)[0], "dme": dme(prob)[0]}
@@ -267,12 +314,10 @@ def constant_rows(train_disp: Tensor, resolutions: dict[str, int]) -> dict[str, 
     Shape:
         - train_disp: any
     """
-    from .motorcycle import load_motorcycle
-
     rows: dict[str, Any] = {"constant (train median)": {}, "constant (test median, oracle)": {}}
     train_median = float(train_disp[torch.isfinite(train_disp)].median())
     for res, bins in resolutions.items():
-        gt = load_motorcycle(res).disparity  # type: ignore[arg-type]
+        gt = _motorcycle(res).disparity
         ok = valid_disparity(gt, bins)
         for name, value in (
             ("constant (train median)", train_median),

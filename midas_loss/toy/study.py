@@ -1,0 +1,231 @@
+"""The study's report: ``study.md`` and the per-seed figures (internal API of the toy pipeline).
+
+The numbers come from :func:`midas_loss.toy.stats.compare_arms` (the ``"study"`` entry of the
+pipeline's result); every difference is written with its confidence interval and sign count.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .config import LABELS
+from .stats import METRICS
+
+__all__ = ["format_study", "write_study_figures"]
+
+_HEADS = {"epe": "EPE", "bad_1": ">1px", "bad_2": ">2px", "bad_3": ">3px"}
+_UNITS = {"epe": "px", "bad_1": "pp", "bad_2": "pp", "bad_3": "pp"}
+_ESTIMATORS = {"dme": "DME", "soft_argmin": "soft-argmin"}
+
+
+def _interval(diff: dict[str, Any]) -> str:
+    return (
+        f"{diff['mean']:+.2f} [{diff['low']:+.2f}, {diff['high']:+.2f}] "
+        f"({diff['better']}/{diff['n']} better)"
+    )
+
+
+def _excludes_zero(diff: dict[str, Any]) -> bool:
+    return bool(diff["high"] < 0 or diff["low"] > 0)
+
+
+def _header(results: dict[str, Any]) -> list[str]:
+    cfg, env, st = results["config"], results.get("environment", {}), results["study"]
+    secs = results.get("seconds", {})
+    est = results.get("estimate_seconds", {})
+    n_members = len(cfg["member_archs"]) * len(cfg["member_seeds"])
+    lines = ["# MIDAS study at toy scale", ""]
+    lines.append(
+        f"Command: `{results.get('command') or 'run in-process (run_pipeline)'}`"
+    )
+    lines.append("")
+    lines.append(
+        f"Machine: {env.get('platform', '?')}, {env.get('cpu_count', '?')} CPUs, Python "
+        f"{env.get('python', '?')}, torch {env.get('torch', '?')}; {cfg['workers']} worker "
+        f"process(es) x {cfg['threads']} thread(s)."
+    )
+    if secs:
+        lines.append(
+            "Time: "
+            + ", ".join(f"{k} {v / 60:.1f} min" for k, v in secs.items())
+            + (
+                f" (estimate before the start: {est['total'] / 60:.1f} min)"
+                if est
+                else ""
+            )
+            + "."
+        )
+    lines += [
+        "",
+        f"Configuration: {cfg['train_pairs']} toy pairs {cfg['height']}x{cfg['width']}, "
+        f"D = {cfg['num_bins']}; ensemble of {n_members} TinyStereoNet(width {cfg['net_width']}) "
+        f"({'/'.join(cfg['member_archs'])} x seeds {cfg['member_seeds']}, {cfg['member_steps']} "
+        f"steps, LaplacianCE); students {cfg['student_arch']}, {cfg['steps']} steps, batch "
+        f"{cfg['batch_size']}, seeds {st['seeds']}: for a given seed every arm starts from the "
+        "same weights and sees the same batches in the same order.",
+        "",
+        "Cells: mean ± standard deviation over the seeds (EPE in px, >N px in % of the pixels "
+        "with ground truth). Differences: arm - "
+        f"{LABELS[st['baseline']]} per seed, then their mean and its "
+        f"{st['confidence']:.0%} interval [low, high] ({st['interval']}); "
+        "'k/n better': in k of the n seeds the arm's value is lower (every metric here is "
+        "better when lower). Differences of rates are in percentage points (pp).",
+        "",
+    ]
+    return lines
+
+
+def format_study(results: dict[str, Any]) -> str:
+    """``study.md``: the per-arm tables and the paired differences, with their intervals.
+
+    Args:
+        results: The pipeline's result with its ``"study"`` entry (or the ``results.json``
+            it wrote).
+
+    Returns:
+        The Markdown text.
+    """
+    st = results["study"]
+    base = st["baseline"]
+    others = [a for a in st["arms"] if a != base]
+    lines = _header(results)
+    hits: list[str] = []
+    total = 0
+    for res, by_est in st["cells"].items():
+        shape = results.get("evaluation_sizes", {}).get(res)
+        size = f"{shape[0]}x{shape[1]}, " if shape else ""
+        for est, by_metric in by_est.items():
+            title = f"Motorcycle, {res} resolution ({size}D = {results['resolutions'][res]}), "
+            lines += [f"## {title}{_ESTIMATORS[est]}", ""]
+            lines.append(
+                "| arm (n seeds) | " + " | ".join(_HEADS[m] for m in METRICS) + " |"
+            )
+            lines.append("|---|" + "---:|" * len(METRICS))
+            for arm in st["arms"]:
+                n = len(by_metric[METRICS[0]][arm]["values"])
+                cells = [
+                    f"{by_metric[m][arm]['mean']:.2f} ± {by_metric[m][arm]['std']:.2f}"
+                    for m in METRICS
+                ]
+                lines.append(f"| {LABELS[arm]} (n={n}) | " + " | ".join(cells) + " |")
+            lines += [
+                "",
+                f"| arm - {LABELS[base]} | "
+                + " | ".join(_HEADS[m] for m in METRICS)
+                + " |",
+            ]
+            lines.append("|---|" + "---:|" * len(METRICS))
+            for arm in others:
+                diffs = [by_metric[m][arm]["difference"] for m in METRICS]
+                lines.append(
+                    f"| {LABELS[arm]} | "
+                    + " | ".join(_interval(d) for d in diffs)
+                    + " |"
+                )
+                for m, d in zip(METRICS, diffs, strict=True):
+                    total += 1
+                    if _excludes_zero(d):
+                        hits.append(
+                            f"- {res}, {_ESTIMATORS[est]}, {_HEADS[m]}: {LABELS[arm]} - "
+                            f"{LABELS[base]} = {d['mean']:+.2f} {_UNITS[m]}, interval "
+                            f"[{d['low']:+.2f}, {d['high']:+.2f}] "
+                            f"({'better' if d['high'] < 0 else 'worse'}; lower in "
+                            f"{d['better']}/{d['n']} seeds)"
+                        )
+            lines.append("")
+    lines += ["## Differences whose interval excludes 0", ""]
+    lines += hits or [f"- none: every interval against {LABELS[base]} contains 0."]
+    lines += [
+        "",
+        f"{len(hits)} of {total} intervals exclude 0. With {total} comparisons at "
+        f"{st['confidence']:.0%}, about {total * (1 - st['confidence']):.1f} would exclude 0 "
+        "by chance if no arm differed from the baseline; the intervals are not corrected for "
+        "multiple comparisons, and the metrics (and both resolutions) are strongly correlated. "
+        "Everything else is a difference this study cannot tell from zero.",
+        "",
+    ]
+    return "\n".join(lines)
+
+
+def write_study_figures(
+    results: dict[str, Any], out: Path, log: Callable[[str], None]
+) -> list[str]:
+    """Per-seed paired differences with their intervals, one figure per resolution.
+
+    Each panel (estimator x metric) shows, per arm, the seeds' ``arm - baseline`` as dots, the
+    mean and its confidence interval as a bar, and 0 as a line.
+
+    Args:
+        results: The pipeline's result with its ``"study"`` entry.
+        out: Output folder (figures go to ``out/figures/study_<resolution>.png``).
+        log: Where a note goes when matplotlib is missing.
+
+    Returns:
+        The paths of the PNG files written (none without matplotlib).
+    """
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        log(
+            "matplotlib is not installed: no study figures (pip install 'midas-loss[plot]')"
+        )
+        return []
+    st = results["study"]
+    base = st["baseline"]
+    others = [a for a in st["arms"] if a != base]
+    fig_dir = out / "figures"
+    fig_dir.mkdir(parents=True, exist_ok=True)
+    written = []
+    jitter = np.linspace(-0.15, 0.15, len(st["seeds"]))
+    for res, by_est in st["cells"].items():
+        fig, axes = plt.subplots(
+            len(by_est),
+            len(METRICS),
+            figsize=(3.2 * len(METRICS), 2.9 * len(by_est) + 0.9),
+            squeeze=False,
+            layout="constrained",
+        )
+        for r, (est, by_metric) in enumerate(by_est.items()):
+            for c, m in enumerate(METRICS):
+                ax = axes[r, c]
+                base_vals = np.asarray(by_metric[m][base]["values"])
+                ax.axhline(0.0, color="0.5", lw=0.8)
+                for x, arm in enumerate(others):
+                    d = by_metric[m][arm]["difference"]
+                    per_seed = np.asarray(by_metric[m][arm]["values"]) - base_vals
+                    ax.plot(x + jitter, per_seed, "o", ms=3, color="0.35", alpha=0.7)
+                    color = "C3" if _excludes_zero(d) else "C0"
+                    ax.errorbar(
+                        x + 0.3,
+                        d["mean"],
+                        yerr=[[d["mean"] - d["low"]], [d["high"] - d["mean"]]],
+                        fmt="s",
+                        ms=4,
+                        color=color,
+                        capsize=3,
+                    )
+                ax.set_xticks(range(len(others)))
+                ax.set_xticklabels(
+                    [LABELS[a] for a in others], rotation=35, ha="right", fontsize=7
+                )
+                ax.set_title(
+                    f"{_ESTIMATORS[est]} {_HEADS[m]} ({_UNITS[m]})", fontsize=9
+                )
+                ax.tick_params(axis="y", labelsize=7)
+        fig.suptitle(
+            f"Motorcycle, {res} resolution: arm - {LABELS[base]} per seed (dots), mean and "
+            f"{st['confidence']:.0%} paired t-interval (bars; red: excludes 0); below 0 = better",
+            fontsize=9,
+        )
+        path = fig_dir / f"study_{res}.png"
+        fig.savefig(path, dpi=90)
+        plt.close(fig)
+        written.append(str(path))
+    return written
