@@ -12,6 +12,13 @@ the repository's own training step (``train`` / ``train_sample`` of its ``main.p
 * ``--loss midas`` gives a finite loss that decreases over a few steps on a fixed batch;
 * ``--loss laplacian`` gives a finite loss.
 
+The data set holds both layouts of the same samples (PSMNet's ``frames_cleanpass`` +
+``frames_disparity``, GwcNet's and PCWNet's ``frames_finalpass`` + ``disparity/``); the one cache
+is generated from the GwcNet-layout list and serves all three repositories (PSMNet finds its
+files by their layout-independent sample keys). Refused flag combinations and caches that do not
+fit the run end ``main.py`` with exit status 2 before its first step, and
+``python -m midas_loss.adapters check`` gives the same verdict without training.
+
 Packages the upstream code imports but this environment lacks (``torchvision`` beside a CPU
 torch wheel it cannot load, ``tensorboardX``, ``chardet``, ``cv2``) are replaced, for the
 training subprocesses only, by small stand-ins written into a temporary folder on their
@@ -152,6 +159,11 @@ _TEST = [
 ]
 
 
+def _gwc(path: str) -> str:
+    """The GwcNet/PCWNet-layout spelling of a PSMNet-layout path (FlyingThings3D)."""
+    return path.replace("frames_cleanpass/", "frames_finalpass/").replace("frames_disparity/", "disparity/")
+
+
 def _scene(seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """A textured 540x960 pair: a slanted background plane and a nearer rectangle; left pixel
     (r, c) shows right pixel (r, c - disp)."""
@@ -173,11 +185,12 @@ def _write_data(root: Path) -> None:
 
     for i, (lft, r, d) in enumerate(_SAMPLES + _TEST):
         left, right, disp = _scene(i)
-        for rel, img in ((lft, left), (r, right)):
-            (root / rel).parent.mkdir(parents=True, exist_ok=True)
-            Image.fromarray(img).save(root / rel)
-        (root / d).parent.mkdir(parents=True, exist_ok=True)
-        write_pfm(root / d, disp)
+        for layout in (str, _gwc):  # the same sample in both layouts
+            for rel, img in ((layout(lft), left), (layout(r), right)):
+                (root / rel).parent.mkdir(parents=True, exist_ok=True)
+                Image.fromarray(img).save(root / rel)
+            (root / layout(d)).parent.mkdir(parents=True, exist_ok=True)
+            write_pfm(root / layout(d), disp)
     # the rest of the layout PSMNet's listflowfile walks (empty folders)
     for sub in ("B", "C"):
         for split in ("TRAIN", "TEST"):
@@ -191,8 +204,8 @@ def _write_data(root: Path) -> None:
                     parents=True, exist_ok=True
                 )
     (root / "driving_disparity").mkdir(exist_ok=True)
-    write_filelist(root / "train.txt", _SAMPLES)
-    write_filelist(root / "test.txt", _TEST)
+    write_filelist(root / "train.txt", [tuple(map(_gwc, x)) for x in _SAMPLES])
+    write_filelist(root / "test.txt", [tuple(map(_gwc, x)) for x in _TEST])
 
 
 _ENSEMBLE = textwrap.dedent(
@@ -382,6 +395,11 @@ def _flags(name: str, data: Path, tmp: Path) -> list[str]:
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
     """The synthetic data set and its cached targets (generated once per module)."""
+    return make_dataset(tmp_path_factory)
+
+
+def make_dataset(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    """Write the data set (both layouts) and generate its one cache from the GwcNet-layout list."""
     if not any(os.environ.get(e) for e in ("MIDAS_PSMNET", "MIDAS_GWCNET", "MIDAS_PCWNET")):
         pytest.skip("no upstream checkout given (MIDAS_PSMNET / MIDAS_GWCNET / MIDAS_PCWNET)")
     tmp = tmp_path_factory.mktemp("midas_data")

@@ -3,18 +3,24 @@
 * :mod:`~midas_loss.adapters.capture`: record the probability volumes of a network's heads by
   rebinding its regression in the model's module namespace (no model file is edited).
 * :mod:`~midas_loss.adapters.heads`: head layouts (pairing, weights) and the loss that replaces
-  the smooth-L1 with :class:`~midas_loss.MixtureLaplacianCE` / :class:`~midas_loss.LaplacianCE`.
+  the smooth-L1 with :class:`~midas_loss.MixtureLaplacianCE` / :class:`~midas_loss.LaplacianCE`;
+  :mod:`~midas_loss.adapters.loss`: :class:`AdapterLoss`, which reads the capture and computes
+  each ``nn.DataParallel`` replica's part on its own device.
 * :mod:`~midas_loss.adapters.repositories`: one table of per-repository constants (pinned
-  commit, model module, regression, head layout, CPU quirks) and the one implementation of the
-  glue (``setup`` for patched training scripts, ``member`` for ``midas-loss generate
-  --ensemble``, opt-in ``cpu_compat``); :mod:`~midas_loss.adapters.psmnet`,
+  commit, model module, regression, head layout, CPU quirks, start-up checks) and the one
+  implementation of the glue (``setup`` for patched training scripts, ``check_args`` and
+  ``check_cache`` before their first step, ``member`` for ``midas-loss generate --ensemble`` and
+  ``midas-loss evaluate --model``, opt-in ``cpu_compat``); :mod:`~midas_loss.adapters.psmnet`,
   :mod:`~midas_loss.adapters.gwcnet`, :mod:`~midas_loss.adapters.pcwnet` bind one entry each.
-* :mod:`~midas_loss.adapters.data` (cached targets in the upstream loaders),
-  :mod:`~midas_loss.adapters.training`, :mod:`~midas_loss.adapters.member`,
+* :mod:`~midas_loss.adapters.keys` (one cache for the three layouts of a SceneFlow copy),
+  :mod:`~midas_loss.adapters.cachecheck` and :mod:`~midas_loss.adapters.startup` (refusals
+  before the first step), :mod:`~midas_loss.adapters.data` (cached targets in the upstream
+  loaders), :mod:`~midas_loss.adapters.training`, :mod:`~midas_loss.adapters.member`,
   :mod:`~midas_loss.adapters.upstream`, :mod:`~midas_loss.adapters.compat`: the pieces.
-* ``python -m midas_loss.adapters apply|revert {psmnet,gwcnet,pcwnet} PATH``: the patches
+* ``python -m midas_loss.adapters apply|revert|status {psmnet,gwcnet,pcwnet} PATH``: the patches
   shipped as ``midas_loss/adapters/patches`` (from the source tree's top-level ``adapters/``
-  folder; see ``adapters/README.md``).
+  folder; see ``adapters/README.md``); ``check NAME PATH --midas-cache DIR``: the start-up cache
+  check alone.
 
 The library never imports this package.
 """
@@ -28,12 +34,12 @@ from .heads import (
     LAYOUTS,
     PCWNET_LAYOUT,
     PSMNET_LAYOUT,
-    AdapterLoss,
     HeadLayout,
     adapter_loss,
     check_pairing,
     pair_volumes,
 )
+from .loss import AdapterLoss, replica_loss
 
 __all__ = [
     "GWCNET_LAYOUT",
@@ -49,5 +55,6 @@ __all__ = [
     "collate",
     "load_crop",
     "pair_volumes",
+    "replica_loss",
     "target_file",
 ]

@@ -1,4 +1,4 @@
-"""``python -m midas_loss.adapters apply|revert|status {psmnet,gwcnet,pcwnet} PATH``."""
+"""``python -m midas_loss.adapters apply|revert|status|check {psmnet,gwcnet,pcwnet} PATH``."""
 
 from __future__ import annotations
 

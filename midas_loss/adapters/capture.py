@@ -15,11 +15,13 @@ Recording rules:
   not pollute them), and, with ``when="grad"`` (the default), only while gradients are enabled
   (evaluation under ``torch.no_grad`` records nothing and keeps no memory).
 * ``nn.DataParallel`` runs one replica per GPU in threads. Records are keyed by the device of
-  the recorded tensor and :meth:`VolumeCapture.volumes` concatenates the per-device records
-  of each head along the batch dimension in device order (what ``DataParallel`` does with its
-  outputs), on the first device. Pass the *outermost* module (the ``DataParallel`` wrapper) so
-  that clearing happens once per forward in the main thread. Recommended for several GPUs:
-  ``DistributedDataParallel``, one process per GPU, where no threads are involved.
+  the recorded tensor: :meth:`VolumeCapture.replicas` gives each device's records where they
+  are (the adapters' loss and DME run per replica, see :mod:`~midas_loss.adapters.loss`), and
+  :meth:`VolumeCapture.volumes` concatenates them along the batch dimension in device order
+  (what ``DataParallel`` does with its outputs), on the first device. Pass the *outermost*
+  module (the ``DataParallel`` wrapper) so that clearing happens once per forward in the main
+  thread. Recommended for several GPUs: ``DistributedDataParallel``, one process per GPU, where
+  no threads are involved.
 """
 
 from __future__ import annotations
@@ -142,7 +144,9 @@ class VolumeCapture:
             counts = {len(v) for v in self._records.values()}
         return max(counts) if counts else 0
 
-    def _gather(self, table: dict[tuple[str, int], list[Any]], what: str) -> list[Tensor]:
+    def _per_device(
+        self, table: dict[tuple[str, int], list[Any]], what: str
+    ) -> list[tuple[tuple[str, int], list[Tensor]]]:
         with self._lock:
             keys = sorted(table)
             per_key = [list(table[k]) for k in keys]
@@ -158,17 +162,44 @@ class VolumeCapture:
                     f"{what}: device {k} recorded {len(recs)} volumes but device {keys[0]} "
                     f"recorded {n}; the replicas disagree"
                 )
+            for i, r in enumerate(recs):
+                if r is None:
+                    raise RuntimeError(
+                        f"{what}: head {i} has no logits (its volume did not come straight from "
+                        "F.softmax in the model module); capture without logits=True"
+                    )
+        return list(zip(keys, per_key, strict=True))
+
+    def _gather(self, table: dict[tuple[str, int], list[Any]], what: str) -> list[Tensor]:
+        per_key = [recs for _, recs in self._per_device(table, what)]
         out: list[Tensor] = []
-        for i in range(n):
+        for i in range(len(per_key[0])):
             parts = [recs[i] for recs in per_key]
-            if any(p is None for p in parts):
-                raise RuntimeError(
-                    f"{what}: head {i} has no logits (its volume did not come straight from "
-                    "F.softmax in the model module); capture without logits=True"
-                )
             dev = parts[0].device
             out.append(parts[0] if len(parts) == 1 else torch.cat([p.to(dev) for p in parts], 0))
         return out
+
+    def replicas(self, logits: bool = False) -> list[tuple[tuple[str, int], list[Tensor]]]:
+        """The records of each device, in device order, without moving them.
+
+        What a loss computed per ``nn.DataParallel`` replica reads: each replica's volumes stay
+        on its device (:meth:`volumes` concatenates them on the first one).
+
+        Args:
+            logits: The pre-softmax logits (needs ``logits=True``) instead of the volumes.
+
+        Returns:
+            ``[(device key, [volume of each head in call order]), ...]``; one entry without
+            ``DataParallel``.
+
+        Shape:
+            - each volume: (B_r, D, H, W), B_r the replica's share of the batch
+        """
+        if logits:
+            if not self.keep_logits:
+                raise RuntimeError("logits: capture_volumes() was called without logits=True")
+            return self._per_device(self._logits, "logits")
+        return self._per_device(self._records, "volumes")
 
     def volumes(self) -> list[Tensor]:
         """The recorded probability volumes, in regression call order.

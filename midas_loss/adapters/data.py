@@ -10,25 +10,13 @@ from torch import Tensor
 from torch.utils.data import default_collate
 
 from ..core.slots import pad_slots
-from ..io.cache import CACHE_SUFFIX, load_target
-from ..io.filelist import cache_path_for
+from ..io.cache import load_target
+from .keys import find_target, target_file
 
 __all__ = ["TARGET_KEY", "collate", "load_crop", "target_file"]
 
 #: Key of the target in the dict samples of the patched GwcNet / PCWNet datasets.
 TARGET_KEY = "midas_target"
-
-
-def target_file(cache: str | os.PathLike[str], disp_path: str, root: str = "") -> str:
-    """Cache file of a disparity file: ``disp_path`` relative to ``root`` (the file list's
-    root, the ``--datapath``), mirrored under ``cache`` with the ``.npz`` suffix, as
-    ``midas-loss generate --root ROOT --out CACHE`` writes it."""
-    rel = disp_path
-    if root:
-        r, d = os.path.abspath(root), os.path.abspath(disp_path)
-        if os.path.commonpath([r, d]) == r:
-            rel = os.path.relpath(d, r)
-    return cache_path_for(cache, rel, CACHE_SUFFIX)
 
 
 def load_crop(
@@ -45,10 +33,14 @@ def load_crop(
     window the images and disparity were cut to (image row order, like the upstream readers'
     flipped PFMs).
 
+    The file is :func:`~midas_loss.adapters.keys.find_target`'s: the one ``disp_path`` mirrors
+    to, or the one with its layout-independent sample key (a cache generated from another
+    repository's layout of the same SceneFlow copy).
+
     Shape:
         - output: (K, 3, height, width)
     """
-    return load_target(target_file(cache, disp_path, root), crop=(top, left, height, width))
+    return load_target(find_target(cache, disp_path, root), crop=(top, left, height, width))
 
 
 def _padded(targets: list[Tensor]) -> list[Tensor]:

@@ -6,10 +6,12 @@ returns (in order), in which order it calls its disparity regression (the order 
 deep-supervision weight of each output, and which outputs have no volume (PCWNet's residual
 refinement ``disp_finetune``, which keeps its smooth-L1 term).
 
-:func:`adapter_loss` / :class:`AdapterLoss` combine the captured volumes, put in the order of
-the returned outputs, with :func:`~midas_loss.losses.mixture_laplacian_ce` (``"midas"``) or
-:func:`~midas_loss.losses.laplacian_ce` (``"laplacian"``) and add the smooth-L1 terms of the
-volume-less outputs.
+:func:`adapter_loss` combines the captured volumes, put in the order of the returned outputs,
+with :func:`~midas_loss.losses.mixture_laplacian_ce` (``"midas"``) or
+:func:`~midas_loss.losses.laplacian_ce` (``"laplacian"``) and adds the smooth-L1 terms of the
+volume-less outputs; :func:`volume_loss` and :func:`residual_loss` are its two parts, which
+:class:`~midas_loss.adapters.loss.AdapterLoss` also computes one ``DataParallel`` replica at a
+time.
 """
 
 from __future__ import annotations
@@ -20,7 +22,7 @@ from typing import Literal
 
 import torch
 import torch.nn.functional as F
-from torch import Tensor, nn
+from torch import Tensor
 
 from ..core.checks import check_choice, check_number, check_tensor
 from ..estimators import soft_argmin
@@ -32,11 +34,14 @@ __all__ = [
     "LOSSES",
     "PCWNET_LAYOUT",
     "PSMNET_LAYOUT",
-    "AdapterLoss",
     "HeadLayout",
     "adapter_loss",
+    "check_outputs",
     "check_pairing",
+    "labels",
     "pair_volumes",
+    "residual_loss",
+    "volume_loss",
 ]
 
 AdapterLossName = Literal["midas", "laplacian"]
@@ -159,7 +164,16 @@ def pair_volumes(layout: HeadLayout, recorded: Sequence[Tensor]) -> list[Tensor]
     return [recorded[i] for i in layout.order]
 
 
-def _outputs(layout: HeadLayout, outputs: Sequence[Tensor]) -> list[Tensor]:
+def check_outputs(layout: HeadLayout, outputs: Sequence[Tensor]) -> list[Tensor]:
+    """The returned disparities of a training forward, checked against ``layout``.
+
+    Raises:
+        TypeError: ``outputs`` is not a sequence of tensors.
+        ValueError: It does not hold one tensor per :attr:`HeadLayout.returned` output.
+
+    Shape:
+        - outputs, output: (B, H, W) or (B, 1, H, W) each
+    """
     if isinstance(outputs, Tensor) or not isinstance(outputs, Sequence):
         raise TypeError(
             f"outputs: expected the sequence of {len(layout.returned)} disparities the "
@@ -187,17 +201,95 @@ def check_pairing(
     Raises:
         ValueError: A volume whose soft-argmin differs from its output, naming both.
     """
-    outs = _outputs(layout, outputs)
+    outs = check_outputs(layout, outputs)
     by_name = dict(zip(layout.returned, outs, strict=True))
     for name, vol in zip(layout.volume_outputs, volumes, strict=True):
         est = soft_argmin(vol.detach(), check_values=False, dtype=torch.float32)
-        out = by_name[name].detach().float().reshape(est.shape)
+        out = by_name[name].detach().float().reshape(est.shape).to(est.device)
         err = float((est - out).abs().max()) if est.numel() else 0.0
         if err > atol * vol.shape[1]:
             raise ValueError(
                 f"volumes: the volume paired with {layout.name} output {name!r} regresses to a "
                 f"disparity that differs from it by up to {err:.4g} bins; the head order is wrong"
             )
+
+
+def labels(
+    layout: HeadLayout, disp: Tensor, mask: Tensor | None, num_bins: int
+) -> tuple[Tensor, Tensor]:
+    """The ground truth and the boolean training mask of a step (the upstream mask when
+    ``mask`` is None).
+
+    Shape:
+        - disp: (B, H, W) or (B, 1, H, W)
+        - mask: (B, H, W) or None
+        - output: two (B, H, W)
+    """
+    disp = check_tensor("disp", disp)
+    if disp.dim() == 4 and disp.shape[1] == 1:
+        disp = disp[:, 0]
+    if mask is None:
+        mask = layout.upstream_mask(disp, num_bins)
+    mask = check_tensor("mask", mask)
+    return disp, mask if mask.dtype == torch.bool else mask.bool()
+
+
+def volume_loss(
+    layout: HeadLayout,
+    vols: Sequence[Tensor],
+    disp: Tensor,
+    mask: Tensor,
+    target: Tensor | None,
+    *,
+    loss: AdapterLossName,
+    from_logits: bool,
+    preset: str,
+    scale: float,
+    reduction: Literal["mean", "sum"] = "mean",
+) -> Tensor:
+    """The weighted CE of the paired volumes (:func:`pair_volumes` order), reduced over the
+    valid pixels (``"mean"``) or summed (``"sum"``, for the per-replica sums).
+
+    Shape:
+        - vols: (B, D, H, W) each
+        - disp, mask: (B, H, W)
+        - target: (B, K, 3, H, W)
+        - output: scalar
+    """
+    if loss == "midas":
+        if target is None:
+            raise ValueError(
+                "target: loss='midas' needs the cached mode parameters (B, K, 3, H, W), got None"
+            )
+        return mixture_laplacian_ce(
+            list(vols), target, disp, mask, weights=layout.volume_weights,
+            from_logits=from_logits, preset=preset, reduction=reduction,
+        )
+    return laplacian_ce(
+        list(vols), disp, mask, scale=scale, weights=layout.volume_weights,
+        from_logits=from_logits, reduction=reduction,
+    )
+
+
+def residual_loss(
+    layout: HeadLayout, outputs: Sequence[Tensor], disp: Tensor, mask: Tensor, total: Tensor
+) -> Tensor:
+    """``total`` plus the upstream smooth-L1 terms of the volume-less outputs (the mean over
+    ``mask``, 0 for an empty mask), in ``total``'s dtype.
+
+    Shape:
+        - outputs: (B, H, W) or (B, 1, H, W) each, as :attr:`HeadLayout.returned`
+        - disp, mask: (B, H, W)
+        - total, output: scalar
+    """
+    by_name = dict(zip(layout.returned, outputs, strict=True))
+    for name, w in zip(layout.residual, layout.residual_weights, strict=True):
+        est = by_name[name].reshape(disp.shape).to(total.dtype)
+        gt = torch.where(mask, disp.to(total.dtype), est.detach())  # finite off the mask
+        per_pixel = F.smooth_l1_loss(est, gt, reduction="none")
+        term = torch.where(mask, per_pixel, torch.zeros_like(per_pixel)).sum()
+        total = total + w * term / mask.sum().clamp_min(1).to(total.dtype)
+    return total
 
 
 def adapter_loss(
@@ -250,118 +342,11 @@ def adapter_loss(
     """
     check_choice("loss", loss, LOSSES)
     check_number("scale", scale, minimum=0.0, strict_min=True)
-    outs = _outputs(layout, outputs)
+    outs = check_outputs(layout, outputs)
     vols = pair_volumes(layout, volumes)
-    d = vols[0].shape[1]
-    disp = check_tensor("disp", disp)
-    if disp.dim() == 4 and disp.shape[1] == 1:
-        disp = disp[:, 0]
-    if mask is None:
-        mask = layout.upstream_mask(disp, d)
-    mask = check_tensor("mask", mask)
-    if mask.dtype != torch.bool:
-        mask = mask.bool()
-    if loss == "midas":
-        if target is None:
-            raise ValueError(
-                "target: loss='midas' needs the cached mode parameters (B, K, 3, H, W), got None"
-            )
-        total = mixture_laplacian_ce(
-            vols,
-            target,
-            disp,
-            mask,
-            weights=layout.volume_weights,
-            from_logits=from_logits,
-            preset=preset,
-        )
-    else:
-        total = laplacian_ce(
-            vols, disp, mask, scale=scale, weights=layout.volume_weights, from_logits=from_logits
-        )
-    if residual and layout.residual:
-        by_name = dict(zip(layout.returned, outs, strict=True))
-        for name, w in zip(layout.residual, layout.residual_weights, strict=True):
-            est = by_name[name].reshape(disp.shape).to(total.dtype)
-            gt = torch.where(mask, disp.to(total.dtype), est.detach())  # finite off the mask
-            per_pixel = F.smooth_l1_loss(est, gt, reduction="none")
-            term = torch.where(mask, per_pixel, torch.zeros_like(per_pixel)).sum()
-            total = total + w * term / mask.sum().clamp_min(1).to(total.dtype)
-    return total
-
-
-class AdapterLoss(nn.Module):
-    """Module form of :func:`adapter_loss`, reading the volumes from a capture.
-
-    Args:
-        layout: The network's layout (:data:`PSMNET_LAYOUT`, ...).
-        capture: The :class:`~midas_loss.adapters.capture.VolumeCapture` of the model.
-        loss: ``"midas"`` or ``"laplacian"``.
-        from_logits: Use the captured logits (the capture needs ``logits=True``).
-        preset: ``"paper"`` or ``"official"`` (MIDAS loss).
-        scale: Laplace scale of ``"laplacian"``.
-        residual: Keep smooth-L1 on the volume-less outputs (PCWNet's ``disp_finetune``,
-            weight 1.3).
-        verify: Check the head pairing on every call (:func:`check_pairing`; one host sync).
-
-    Shape:
-        - outputs: sequence of (B, H, W)
-        - disp, mask: (B, H, W)
-        - target: (B, K, 3, H, W)
-        - output: scalar
-    """
-
-    def __init__(
-        self,
-        layout: HeadLayout,
-        capture: object,
-        *,
-        loss: AdapterLossName = "midas",
-        from_logits: bool = False,
-        preset: str = "paper",
-        scale: float = 0.8,
-        residual: bool = True,
-        verify: bool = False,
-    ) -> None:
-        super().__init__()
-        if not isinstance(layout, HeadLayout):
-            raise TypeError(f"layout: expected a HeadLayout, got {type(layout).__name__}")
-        self.layout = layout
-        self.capture = capture
-        self.loss = check_choice("loss", loss, LOSSES)
-        self.from_logits = bool(from_logits)
-        self.preset = preset
-        self.scale = float(check_number("scale", scale, minimum=0.0, strict_min=True))
-        self.residual = bool(residual)
-        self.verify = bool(verify)
-
-    def forward(
-        self,
-        outputs: Sequence[Tensor],
-        disp: Tensor,
-        mask: Tensor | None = None,
-        target: Tensor | None = None,
-    ) -> Tensor:
-        probs = self.capture.volumes()  # type: ignore[attr-defined]
-        if self.verify:
-            check_pairing(self.layout, pair_volumes(self.layout, probs), outputs)
-        vols = self.capture.logits() if self.from_logits else probs  # type: ignore[attr-defined]
-        return adapter_loss(
-            self.layout,
-            vols,
-            outputs,
-            disp,
-            mask,
-            target,
-            loss=self.loss,
-            from_logits=self.from_logits,
-            preset=self.preset,
-            scale=self.scale,
-            residual=self.residual,
-        )
-
-    def extra_repr(self) -> str:
-        return (
-            f"layout={self.layout.name}, loss={self.loss!r}, from_logits={self.from_logits}, "
-            f"preset={self.preset!r}, residual={self.residual}"
-        )
+    disp, mask = labels(layout, disp, mask, vols[0].shape[1])
+    total = volume_loss(
+        layout, vols, disp, mask, target, loss=loss, from_logits=from_logits, preset=preset,
+        scale=scale,
+    )
+    return residual_loss(layout, outs, disp, mask, total) if residual else total

@@ -1,4 +1,5 @@
-"""Apply and revert the adapter patches on an upstream checkout (``python -m midas_loss.adapters``).
+"""Apply and revert the adapter patches on an upstream checkout (``python -m midas_loss.adapters``);
+``check`` runs the start-up cache check of :mod:`~midas_loss.adapters.cachecheck` alone.
 
 The patches are ``<repo>/*.patch`` files: the installed package ships them as its data folder
 ``midas_loss/adapters/patches`` (built from the repository's top-level ``adapters/`` folder, their
@@ -29,6 +30,7 @@ import tempfile
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
+from .cachecheck import check_cache, training_disparities
 from .repositories import REPOSITORIES
 
 __all__ = [
@@ -324,29 +326,49 @@ def revert_patches(
         raise ValueError(f"path: the {name} patches are not applied to {path}")
 
 
+def _check_command(args: argparse.Namespace) -> int:
+    """``check``: the start-up cache check of a training run, without training."""
+    disparities, root = training_disparities(
+        REPOSITORIES[args.repo].samples, os.path.abspath(args.path), datapath=args.datapath,
+        trainlist=args.trainlist,
+    )
+    report = check_cache(args.midas_cache, disparities, root=root, maxdisp=args.maxdisp, preset=args.preset)
+    print("\n".join(report.lines()))
+    return 2 if report.problems() else 0
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``python -m midas_loss.adapters``; returns the exit status."""
     parser = argparse.ArgumentParser(
         prog="python -m midas_loss.adapters",
-        description="Patch an upstream stereo repository for MIDAS training.",
+        description="Patch an upstream stereo repository for MIDAS training, or check a target cache.",
     )
     sub = parser.add_subparsers(dest="command", required=True)
     for cmd, text, force in (
         ("apply", "apply the patches", "accept a commit other than the pinned one, and local changes in the patched files"),
         ("revert", "undo the patches (also a partial apply)", "accept a commit other than the pinned one"),
         ("status", "say whether the patches are applied, and list local changes", ""),
+        ("check", "check that a target cache fits a training run (metadata only, what main.py checks at start-up)", ""),
     ):
         p = sub.add_parser(cmd, help=text)
         p.add_argument("repo", choices=sorted(REPOSITORIES))
         p.add_argument("path", help="the upstream git checkout")
         if force:
             p.add_argument("--force", action="store_true", help=force)
+    c = sub.choices["check"]
+    c.add_argument("--midas-cache", required=True, metavar="DIR", help="the cache of midas-loss generate --out DIR")
+    c.add_argument("--datapath", default=None, help="the run's --datapath (PSMNet: required, its loader walks it)")
+    c.add_argument("--trainlist", default=None, help="GwcNet/PCWNet: the run's --trainlist (default PATH/filenames/sceneflow_train.txt)")
+    c.add_argument("--maxdisp", type=int, default=192, help="the run's --maxdisp (default 192)")
+    c.add_argument("--preset", choices=("paper", "official"), default="paper", help="the run's --preset (default paper)")
     args = parser.parse_args(argv)
     try:
         if args.command == "apply":
             apply_patches(args.repo, args.path, force=args.force)
         elif args.command == "revert":
             revert_patches(args.repo, args.path, force=args.force)
+        elif args.command == "check":
+            return _check_command(args)
         else:
             print("\n".join(patch_state(args.repo, args.path).lines()))
     except ValueError as e:

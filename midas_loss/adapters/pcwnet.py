@@ -23,8 +23,9 @@ from .compat import warp
 from .repositories import REPOSITORIES
 
 __all__ = [
-    "LAYOUT", "MODULE", "PINNED_COMMIT", "REGRESSION", "capture", "cpu_compat", "member", "setup", "warp",
+    "LAYOUT", "MODULE", "PINNED_COMMIT", "REGRESSION", "capture", "check_args", "check_cache", "cpu_compat", "member", "setup", "warp",
 ]
 
 REPOSITORY = REPOSITORIES["pcwnet"]
-PINNED_COMMIT, LAYOUT, MODULE, REGRESSION, capture, cpu_compat, setup, member = REPOSITORY.exports()
+(PINNED_COMMIT, LAYOUT, MODULE, REGRESSION, capture, cpu_compat, setup, member, check_args,
+ check_cache) = REPOSITORY.exports()

@@ -12,7 +12,8 @@ from __future__ import annotations
 
 from .repositories import REPOSITORIES
 
-__all__ = ["LAYOUT", "MODULE", "PINNED_COMMIT", "REGRESSION", "capture", "cpu_compat", "member", "setup"]
+__all__ = ["LAYOUT", "MODULE", "PINNED_COMMIT", "REGRESSION", "capture", "check_args", "check_cache", "cpu_compat", "member", "setup"]
 
 REPOSITORY = REPOSITORIES["psmnet"]
-PINNED_COMMIT, LAYOUT, MODULE, REGRESSION, capture, cpu_compat, setup, member = REPOSITORY.exports()
+(PINNED_COMMIT, LAYOUT, MODULE, REGRESSION, capture, cpu_compat, setup, member, check_args,
+ check_cache) = REPOSITORY.exports()

@@ -13,14 +13,17 @@ from __future__ import annotations
 import dataclasses
 import os
 import types
+from collections.abc import Callable, Sequence
 from typing import Any, Literal
 
 from torch import nn
 
+from .cachecheck import CacheReport
 from .capture import VolumeCapture, capture_volumes
 from .compat import Undo, no_cuda, warp_with
 from .heads import GWCNET_LAYOUT, PCWNET_LAYOUT, PSMNET_LAYOUT, HeadLayout
 from .member import MemberCompat, UpstreamMember
+from .startup import ErrorHandler, argument_problems, check_run_cache, report_error
 from .training import TrainingAdapter
 from .upstream import import_upstream, load_weights, resolve_module, upstream_path
 
@@ -29,7 +32,7 @@ __all__ = ["REPOSITORIES", "Repository"]
 _COMMON_FLAGS = (
     "--loss {smoothl1,midas,laplacian}  training loss (default smoothl1 = upstream, unchanged)",
     "--midas-cache DIR                  cached targets of `midas-loss generate --root DATAPATH --out DIR`",
-    "--preset {paper,official}          valid-pixel rule of --loss midas (default paper)",
+    "--preset {paper,official}          valid-pixel rule of --loss midas (default paper); must match the cache",
     "--midas-logits                     use the captured logits (log_softmax) in the loss",
     "--estimator {soft_argmin,dme}      disparity estimator at evaluation (default soft_argmin)",
     "--cpu                              opt-in CPU compatibility (no .cuda())",
@@ -58,6 +61,11 @@ class Repository:
         member_compat: When a member runs under :meth:`cpu_compat` (see
             :data:`~midas_loss.adapters.member.MEMBER_COMPAT`).
         rebinds_warp: :meth:`cpu_compat` also rebinds ``warp`` in :attr:`module` (PCWNet).
+        samples: How the training loader lists its samples: ``"walk"`` (PSMNet walks the
+            ``--datapath`` folders) or ``"list"`` (a ``--trainlist`` file).
+        unsupported_models: ``(--model value, reason)`` of networks the adapter refuses.
+        cache_datasets: ``--dataset`` values whose loader reads the cache (empty: no flag).
+        save_flag: Flag of the checkpoint folder upstream writes to without creating it.
     """
 
     name: str
@@ -76,15 +84,53 @@ class Repository:
     multiple: int = 16
     member_compat: MemberCompat = "never"
     rebinds_warp: bool = False
+    samples: Literal["walk", "list"] = "list"
+    unsupported_models: tuple[tuple[str, str], ...] = ()
+    cache_datasets: tuple[str, ...] = ()
+    save_flag: str | None = None
 
     def exports(self) -> tuple[Any, ...]:
         """What a per-repository module binds: ``(commit, layout, module, regression, capture,
-        cpu_compat, setup, member)`` (the names ``PINNED_COMMIT``, ``LAYOUT``, ``MODULE``,
-        ``REGRESSION``, ``capture``, ``cpu_compat``, ``setup``, ``member``)."""
+        cpu_compat, setup, member, check_args, check_cache)`` (the names ``PINNED_COMMIT``,
+        ``LAYOUT``, ``MODULE``, ``REGRESSION``, ``capture``, ``cpu_compat``, ``setup``,
+        ``member``, ``check_args``, ``check_cache``)."""
         return (
-            self.commit, self.layout, self.module, self.regression,
-            self.capture, self.cpu_compat, self.setup, self.member,
+            self.commit, self.layout, self.module, self.regression, self.capture,
+            self.cpu_compat, self.setup, self.member, self.check_args, self.check_cache,
         )
+
+    def check_args(self, args: Any, error: ErrorHandler | None = None) -> None:
+        """Refuse, right after parsing, the flag combinations of a patched ``main.py`` that
+        cannot do what they say (:func:`~midas_loss.adapters.startup.argument_problems`), then
+        resolve ``args.preset`` (None when not given) to ``"paper"``.
+
+        Args:
+            args: The parsed arguments.
+            error: Receives the message (``parser.error``, which exits); None raises.
+
+        Raises:
+            ValueError: A refused combination (when ``error`` is None or returns).
+        """
+        problems = argument_problems(
+            args, title=self.title, unsupported_models=self.unsupported_models,
+            cache_datasets=self.cache_datasets, save_flag=self.save_flag,
+        )
+        if problems:
+            report_error("\n  ".join(problems), error)
+        args.preset = args.preset or "paper"
+
+    def check_cache(
+        self,
+        args: Any,
+        disparities: Sequence[str],
+        *,
+        root: str = "",
+        error: ErrorHandler | None = None,
+        echo: Callable[[str], object] = print,
+    ) -> CacheReport | None:
+        """Refuse, before the first step, a ``--midas-cache`` that does not fit the run
+        (:func:`~midas_loss.adapters.startup.check_run_cache`); None without a cache."""
+        return check_run_cache(args, disparities, root=root, error=error, echo=echo)
 
     def resolve(self, module: types.ModuleType | None = None) -> types.ModuleType:
         """``module``, or the imported :attr:`module` of the training script."""
@@ -129,7 +175,7 @@ class Repository:
         drop = bool(layout.residual) and bool(getattr(args, "midas_no_finetune", False))
         return TrainingAdapter(
             model, layout, self.resolve(module), self.regression, self.kind,
-            loss=args.loss, estimator=args.estimator, preset=getattr(args, "preset", "paper"),
+            loss=args.loss, estimator=args.estimator, preset=getattr(args, "preset", None) or "paper",
             from_logits=getattr(args, "midas_logits", False), residual=not drop,
         )
 
@@ -181,6 +227,12 @@ class Repository:
         )
 
 
+_PSMNET_BASIC = (
+    "the adapter captures the stacked-hourglass network (models/stackhourglass.py) only; "
+    "models/basic.py has one head, and at the pinned commit its forward does not run on "
+    "Python 3 (it sizes the cost volume with maxdisp/4, a float); use --model stackhourglass"
+)
+
 REPOSITORIES: dict[str, Repository] = {
     # The regression is a class built inline, imported into models/stackhourglass.py from
     # models/submodule.py (its constructor calls .cuda(), so members run on the input's device).
@@ -188,10 +240,13 @@ REPOSITORIES: dict[str, Repository] = {
     # taken from sys.modules.
     "psmnet": Repository(
         "psmnet", "PSMNet", "JiaRenChang/PSMNet", "87ac9093afbf6545c093bd9d26c5ffd66e49a7b8",
-        _COMMON_FLAGS, module="models.stackhourglass", regression="disparityregression",
+        (*_COMMON_FLAGS,
+         "--batch-size N                     training batch (default 12, what upstream hard-codes)"),
+        module="models.stackhourglass", regression="disparityregression",
         kind="class", env="MIDAS_PSMNET", layout=PSMNET_LAYOUT,
         networks=(("psmnet", "PSMNet"),), default_network="psmnet",
-        checkpoint_key="state_dict", multiple=16, member_compat="cpu",
+        checkpoint_key="state_dict", multiple=16, member_compat="cpu", samples="walk",
+        unsupported_models=(("basic", _PSMNET_BASIC),), save_flag="savemodel",
     ),
     # Device-agnostic model files; only main.py calls .cuda().
     "gwcnet": Repository(
@@ -199,7 +254,7 @@ REPOSITORIES: dict[str, Repository] = {
         _COMMON_FLAGS, module="models.gwcnet", regression="disparity_regression",
         kind="function", env="MIDAS_GWCNET", layout=GWCNET_LAYOUT,
         networks=(("gwcnet-g", "GwcNet_G"), ("gwcnet-gc", "GwcNet_GC")),
-        default_network="gwcnet-gc", multiple=16,
+        default_network="gwcnet-gc", multiple=16, cache_datasets=("sceneflow",),
     ),
     # warp builds its grid with x.get_device() (-1 on the CPU): members always run with the
     # device-agnostic warp.
@@ -211,5 +266,6 @@ REPOSITORIES: dict[str, Repository] = {
         env="MIDAS_PCWNET",
         layout=PCWNET_LAYOUT, networks=(("gwcnet-g", "PWCNet_G"), ("gwcnet-gc", "PWCNet_GC")),
         default_network="gwcnet-gc", multiple=32, member_compat="always", rebinds_warp=True,
+        cache_datasets=("sceneflow",),
     ),
 }

@@ -5,16 +5,39 @@ from __future__ import annotations
 import types
 from collections.abc import Sequence
 
+import torch
 from torch import Tensor, nn
 
 from ..core.checks import check_choice
 from ..estimators import dme
 from .capture import capture_volumes
-from .heads import AdapterLoss, HeadLayout
+from .heads import HeadLayout
+from .loss import AdapterLoss
 
-__all__ = ["ESTIMATORS", "TrainingAdapter"]
+__all__ = ["ESTIMATORS", "TrainingAdapter", "check_network"]
 
 ESTIMATORS: tuple[str, ...] = ("soft_argmin", "dme")
+
+
+def check_network(model: nn.Module, module: types.ModuleType, name: str) -> None:
+    """Refuse a network whose forward does not run in ``module``, where the regression ``name``
+    is captured: its volumes would never be recorded (e.g. PSMNet's ``basic`` network, defined
+    in ``models.basic``, with the capture in ``models.stackhourglass``).
+
+    Raises:
+        ValueError: The network class (inside a wrapper that holds it as ``.module``, such as
+            ``DataParallel`` and ``DistributedDataParallel``) is defined in another module.
+    """
+    net = model
+    while isinstance(getattr(net, "module", None), nn.Module):
+        net = net.module  # type: ignore[assignment]
+    where = type(net).__module__
+    if where != module.__name__:
+        raise ValueError(
+            f"model: the adapter captures {module.__name__}.{name}, but the network is "
+            f"{where}.{type(net).__name__}, whose volumes it would never see; use a network of "
+            f"{module.__name__}"
+        )
 
 
 class TrainingAdapter:
@@ -28,7 +51,7 @@ class TrainingAdapter:
         loss: ``"smoothl1"`` (nothing to do), ``"midas"`` or ``"laplacian"``.
         estimator: ``"soft_argmin"`` (upstream) or ``"dme"`` for evaluation.
         preset, scale, residual, from_logits, verify: as in
-            :class:`~midas_loss.adapters.heads.AdapterLoss`.
+            :class:`~midas_loss.adapters.loss.AdapterLoss`.
     """
 
     def __init__(
@@ -49,6 +72,7 @@ class TrainingAdapter:
     ) -> None:
         check_choice("loss", loss, ("smoothl1", "midas", "laplacian"))
         check_choice("estimator", estimator, ESTIMATORS)
+        check_network(model, module, name)
         self.layout = layout
         self.loss_name = loss
         self.estimator = estimator
@@ -72,7 +96,9 @@ class TrainingAdapter:
         mask: Tensor | None,
         target: Tensor | None = None,
     ) -> Tensor:
-        """The loss of the last forward (then the records are dropped).
+        """The loss of the last forward (then the records are dropped); with several
+        ``DataParallel`` replicas, each replica's part on its own device
+        (:func:`~midas_loss.adapters.loss.replica_loss`).
 
         Raises:
             RuntimeError: The adapter was set up with ``loss="smoothl1"``.
@@ -80,13 +106,11 @@ class TrainingAdapter:
         Shape:
             - outputs: sequence of (B, H, W)
             - disp, mask: (B, H, W)
-            - target: (B, K, 3, H, W)
+            - target: (B, K, 3, H, W), best left on the CPU (copied to each replica's device)
             - output: scalar
         """
         if self.head is None:
             raise RuntimeError("loss: this adapter was set up with loss='smoothl1'")
-        if target is not None:
-            target = target.to(disp.device, non_blocking=True)
         try:
             return self.head(outputs, disp, mask, target)
         finally:
@@ -94,7 +118,9 @@ class TrainingAdapter:
 
     def estimate(self, disp_est: Tensor) -> Tensor:
         """The final disparity of the last forward from the chosen estimator, shaped like
-        ``disp_est`` (the upstream soft-argmin output it replaces).
+        ``disp_est`` (the upstream soft-argmin output it replaces). DME runs on each
+        ``DataParallel`` replica's last volume on its device; only the disparities are gathered
+        (on ``disp_est``'s device).
 
         Shape:
             - disp_est: (B, H, W) or (B, 1, H, W)
@@ -102,10 +128,12 @@ class TrainingAdapter:
         """
         if self.estimator == "soft_argmin":
             return disp_est
-        vol = self.capture.volumes()[-1]
-        self.capture.clear()
-        est = dme(vol, check_values=False)
-        return est.reshape(disp_est.shape).to(disp_est.device, disp_est.dtype)
+        try:  # each replica's last volume on its device; only the disparities are gathered
+            parts = [dme(recs[-1], check_values=False) for _, recs in self.capture.replicas()]
+        finally:
+            self.capture.clear()
+        est = torch.cat([p.to(disp_est.device) for p in parts], 0)
+        return est.reshape(disp_est.shape).to(disp_est.dtype)
 
     def remove(self) -> None:
         """Undo the capture."""

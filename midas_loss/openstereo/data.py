@@ -24,7 +24,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ..adapters import target_file
+from ..adapters.keys import find_target
 from ..core.slots import pad_slots
 from ..io import CacheFileError, load_target, read_metadata, read_target_shape
 from .config import MidasConfig
@@ -92,11 +92,17 @@ def check_transforms(names: Sequence[str]) -> None:
 
 
 def cache_file_for(cache_dir: str, root: str, disp_path: str) -> str:
-    """The cache file of a sample: its disparity path (relative to the data set's
-    ``DATA_PATH``, as in OpenStereo's split files) mirrored under ``cache_dir`` with ``.npz``,
-    what ``midas-loss generate --root DATA_PATH --out CACHE_DIR`` writes. The one place that
-    maps a sample to its cache file."""
-    return target_file(cache_dir, os.path.join(root, disp_path), root)
+    """The cache file of a sample (``disp_path`` relative to the data set's ``DATA_PATH``, as
+    in OpenStereo's split files): the file ``midas-loss generate --root DATA_PATH --out
+    CACHE_DIR`` wrote for it, found as the adapters find theirs
+    (:func:`midas_loss.adapters.keys.find_target`): the mirrored path when it exists, else the
+    one file with the same layout-independent sample key, so one cache serves OpenStereo and
+    the three research repositories. The one place that maps a sample to its cache file.
+
+    Raises:
+        CacheFileError: No file for the sample.
+    """
+    return find_target(cache_dir, os.path.join(root, disp_path), root)
 
 
 def check_cache(path: str, num_bins: int) -> None:
