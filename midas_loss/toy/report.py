@@ -11,7 +11,7 @@ import numpy as np
 
 from .config import LABELS, THRESHOLDS
 
-__all__ = ["format_tables", "jsonable", "write_figures"]
+__all__ = ["format_tables", "jsonable", "pyplot", "write_figures"]
 
 
 def _agg(values: list[float]) -> tuple[float, float]:
@@ -63,6 +63,20 @@ def format_tables(results: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def pyplot(log: Callable[[str], None], what: str) -> Any:
+    """``matplotlib.pyplot`` on the Agg back-end, or ``None`` (after a note to ``log`` that
+    no ``what`` are written) when matplotlib is not installed."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        log(f"matplotlib is not installed: no {what} (pip install 'midas-loss[plot]')")
+        return None
+    return plt
+
+
 def write_figures(
     results: dict[str, Any],
     maps: dict[str, dict[str, np.ndarray]],
@@ -80,13 +94,8 @@ def write_figures(
     Returns:
         The paths of the PNG files written (none without matplotlib).
     """
-    try:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:
-        log("matplotlib is not installed: no figures (pip install 'midas-loss[plot]')")
+    plt = pyplot(log, "figures")
+    if plt is None:
         return []
     from .motorcycle import load_motorcycle
 

@@ -13,6 +13,7 @@ from typing import Any
 import numpy as np
 
 from .config import LABELS
+from .report import pyplot
 from .stats import METRICS
 
 __all__ = ["format_study", "write_study_figures"]
@@ -167,15 +168,8 @@ def write_study_figures(
     Returns:
         The paths of the PNG files written (none without matplotlib).
     """
-    try:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:
-        log(
-            "matplotlib is not installed: no study figures (pip install 'midas-loss[plot]')"
-        )
+    plt = pyplot(log, "study figures")
+    if plt is None:
         return []
     st = results["study"]
     base = st["baseline"]
