@@ -9,7 +9,7 @@ import pytest
 
 sys.path.insert(0, os.path.dirname(__file__))
 
-from _volumes import SIZES, noisy_volume  # noqa: E402
+from _volumes import SIZES, noisy_volume
 
 
 @pytest.fixture(scope="module", params=sorted(SIZES))
