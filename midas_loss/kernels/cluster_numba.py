@@ -8,8 +8,9 @@ clusters ranked by their total weight rounded to float32 (ties: the cluster lyin
 Per pixel the valid points are gathered into scratch and sorted by mu (counting sort into
 buckets, then insertion sort within them); linear passes find the core points, clusters,
 border points and sums. Rows (B * H) run in parallel, each with its own scratch, copying the
-points of 32 pixels at a time into a contiguous block and writing whole output rows. The per-pixel steps (:func:`_label_and_cluster`,
-:func:`_store_pixel`, :func:`_store_row`) are shared with the fused kernel (:mod:`.target_numba`).
+points of 32 pixels at a time into a contiguous block and writing whole output rows. The
+per-pixel steps (:func:`_label_and_cluster`, :func:`_store_pixel`, :func:`_store_row`) are
+shared with the fused kernel (:mod:`.target_numba`).
 
 Without ``max_clusters``, K' (the largest cluster count of any pixel) is known only after
 clustering: the first pass writes ``FIRST_SLOTS`` slots and every pixel's count, then only the
@@ -211,10 +212,9 @@ def _cluster_pixel(
     gw, gmu, gb, n, num_bins, radius, min_pts, drop_noise, bucket, start, s, sp,
     kind, cid, right, has_left, seed, cnt, tw, tmu, tb, key, order,
 ):  # pragma: no cover - compiled
-    """Cluster one pixel's ``n`` gathered points (valid member points in point order, the label
-    point last): sort, cluster, rank. Returns (number of clusters, the label point's cluster);
-    ``order[:nc]`` holds the clusters in output order and ``cnt``, ``tw``, ``tmu``, ``tb`` their
-    sizes and sums. Scratch of at least ``n`` entries, ``start`` of ``2 * n + 1``."""
+    """Sort, cluster and rank one pixel's ``n`` gathered points (valid member points, the label
+    point last). Returns (number of clusters, the label point's cluster); ``order[:nc]`` holds
+    the clusters in output order, ``cnt``, ``tw``, ``tmu``, ``tb`` their sizes and sums."""
     n_buckets = 2 * n  # buckets of the sort, over [0, num_bins)
     scale = n_buckets / np.float64(num_bins)
     for c in range(n_buckets + 1):
@@ -244,8 +244,7 @@ def _cluster_pixel(
 
 @njit(inline="always")
 def _write_slots(res, x, k_out, nc, label_c, lab, order, cnt, tw, tmu, tb):  # pragma: no cover
-    """Pixel ``x``'s first ``k_out`` ranked cluster means into ``res[:, :, x]`` (label cluster
-    centred on the label), empty slots (0, 0, 1) after the ``nc`` clusters."""
+    """Pixel ``x``'s ranked cluster means into ``res[:, :, x]``, then empty slots (0, 0, 1)."""
     for j in range(k_out):
         if j < nc:
             c = order[j]
@@ -295,11 +294,12 @@ def _store_pixel(
 
 @njit(inline="always")
 def _store_row(out, res, b, y, k_out, redo_above):  # pragma: no cover - compiled
-    """Row ``y``'s buffer into ``out`` on the first pass (whole rows: cheaper than pixels)."""
+    """Row ``y``'s buffer into ``out`` on the first pass, element by element (see :func:`njit`)."""
     if redo_above < 0:
         for j in range(k_out):
             for ch in range(3):
-                out[b, j, ch, y, :] = res[j, ch, :]
+                for x in range(res.shape[2]):
+                    out[b, j, ch, y, x] = res[j, ch, x]
 
 
 @njit()

@@ -149,7 +149,12 @@ def _required_numba() -> Any:
 
 def njit(**options: Any) -> Callable[[Callable[..., Any]], Callable[..., Any]]:
     """``numba.njit`` with ``cache=True`` (compiled once per installation and signature, then
-    loaded from disk) and ``nogil=True``; imports numba."""
+    loaded from disk) and ``nogil=True``; imports numba.
+
+    Kernels copy arrays element by element, never by slice assignment (``a[i, :] = b[j, :]``):
+    that compiles numba's shape-mismatch error message, several seconds in every process
+    that compiles a kernel.
+    """
     return _required_numba().njit(cache=True, nogil=True, **options)
 
 
