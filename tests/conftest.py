@@ -5,7 +5,6 @@ import zlib
 
 import numpy as np
 import pytest
-import torch
 from hypothesis import settings
 
 # tests/_reference.py is imported by name from the tests.
@@ -25,6 +24,8 @@ def _seeded(request: pytest.FixtureRequest) -> None:
     generators, and a test module's ``RNG`` (a numpy Generator) when it has one. A test's inputs
     then do not depend on which tests ran before it in the same process (pytest-xdist shares
     the tests out among processes in no fixed order)."""
+    import torch  # here, not at the top: pytest-xdist's controller process runs no test
+
     seed = zlib.crc32(request.node.nodeid.encode())
     torch.manual_seed(seed)
     random.seed(seed)
@@ -70,6 +71,8 @@ def pytest_sessionstart(session: object) -> None:
     worker = os.environ.get("PYTEST_XDIST_WORKER")
     if worker is None:
         return  # one process: kernels compile on first use
+    import torch
+
     count = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
     # The workers share the cores: as many torch threads each as leaves none oversubscribed
     # (tests that depend on a thread count set it themselves).
@@ -78,3 +81,27 @@ def pytest_sessionstart(session: object) -> None:
 
     if HAVE_NUMBA and numba_module() is not None:
         _compile_share(worker, count, os.environ.get("PYTEST_XDIST_TESTRUNUID", "run"))
+
+
+#: The test files that take longest (several seconds of subprocesses, training or property
+#: tests each), longest first. pytest-xdist hands out whole files (``--dist loadfile``) in
+#: collection order (``--no-loadscope-reorder``): starting with these keeps the workers busy
+#: until the end instead of leaving one alone with the wheel build.
+LONG_FILES = (
+    "test_examples.py",
+    "test_wheel.py",
+    "test_generate_overlap.py",
+    "test_clustering.py",
+    "test_generate_dist.py",
+    "test_modes.py",
+    "test_toy_study.py",
+    "test_cli.py",
+    "test_generate.py",
+    "test_adapters_patching.py",
+    "test_target_fused.py",
+)
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    rank = {name: i for i, name in enumerate(LONG_FILES)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(LONG_FILES)))  # stable

@@ -13,7 +13,6 @@ import pytest
 import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from scipy.stats import rankdata
 from test_datasets import PAIRS, H, W, expected, fake_left, make_all, make_kitti
 
 from midas_loss.cli.evaluate import add_evaluate_parser, run_evaluate
@@ -333,6 +332,8 @@ def test_rank_with_ties_by_hand():
 @settings(max_examples=60, deadline=None)
 @given(st.lists(st.integers(0, 6).map(lambda x: x / 4), min_size=1, max_size=9))
 def test_rank_with_ties_matches_average_ranking(values):
+    from scipy.stats import rankdata  # the reference (imported here: it takes seconds)
+
     ranks = rank_with_ties(values)
     np.testing.assert_allclose(ranks, rankdata(values, method="average"))
     n = len(values)

@@ -76,10 +76,15 @@ def test_auto_choice() -> None:
     assert use_numba("numba", leaf)
 
 
-def test_import_does_not_load_numba() -> None:
+def test_import_and_command_line_stay_light() -> None:
+    """``import midas_loss`` and the command line's parser (every ``midas-loss`` run builds it)
+    load none of numba, scipy or matplotlib: each takes seconds to import."""
     import subprocess
     import sys
 
-    code = "import sys, midas_loss; print('numba' in sys.modules)"
+    code = (
+        "import sys, midas_loss, midas_loss.cli; midas_loss.cli.build_parser(); "
+        "print(sorted(m for m in ('numba', 'scipy', 'matplotlib') if m in sys.modules))"
+    )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    assert out.stdout.strip() == "False"
+    assert out.stdout.strip() == "[]"

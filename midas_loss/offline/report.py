@@ -15,8 +15,6 @@ import numbers
 from collections.abc import Mapping, Sequence
 from typing import Any
 
-from scipy.stats import rankdata
-
 __all__ = [
     "DatasetResult",
     "EvaluationReport",
@@ -152,6 +150,8 @@ def rank_with_ties(values: Sequence[float], *, decimals: int | None = 2) -> list
             keys.append(math.inf)  # after every number; NaNs tie with each other
         else:
             keys.append(round(x, decimals) if decimals is not None else x)
+    from scipy.stats import rankdata  # here: importing scipy.stats takes seconds
+
     return [float(r) for r in rankdata(keys, method="average")]
 
 
