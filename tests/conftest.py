@@ -89,19 +89,27 @@ def pytest_sessionstart(session: object) -> None:
 #: until the end instead of leaving one alone with the wheel build.
 LONG_FILES = (
     "test_examples.py",
-    "test_wheel.py",
-    "test_generate_overlap.py",
     "test_clustering.py",
+    "test_generate_overlap.py",
     "test_generate_dist.py",
-    "test_modes.py",
     "test_toy_study.py",
-    "test_cli.py",
+    "test_wheel.py",
+    "test_modes.py",
+    "test_toy_net.py",
     "test_generate.py",
+    "test_cli.py",
     "test_adapters_patching.py",
     "test_target_fused.py",
+    "test_numba_backend.py",
+    "test_toy_motorcycle.py",
+    "test_losses.py",
 )
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    here = os.path.dirname(__file__)
+    missing = [name for name in LONG_FILES if not os.path.isfile(os.path.join(here, name))]
+    if missing:  # a renamed file would silently lose its place
+        raise pytest.UsageError(f"conftest.LONG_FILES: no such test file {missing}")
     rank = {name: i for i, name in enumerate(LONG_FILES)}
     items.sort(key=lambda item: rank.get(item.path.name, len(LONG_FILES)))  # stable

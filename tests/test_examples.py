@@ -133,7 +133,7 @@ def test_mini_pipeline_smoke(tmp_path: Path) -> None:
     rows = [*r["members"], *r["students"], *({"scores": v} for v in r["constants"].values())]
     for row in rows:
         for est in ("soft_argmin", "dme"):
-            s = row["scores"]["half"][est]
+            s = row["scores"]["quarter"][est]  # the smoke preset evaluates at quarter resolution
             assert set(s) == {"epe", "bad_1", "bad_2", "bad_3"}
             assert s["epe"] is not None and s["epe"] >= 0
             assert 0 <= s["bad_3"] <= s["bad_2"] <= s["bad_1"] <= 100

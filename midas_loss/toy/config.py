@@ -234,9 +234,10 @@ class DemoConfig:
 
 
 #: Named configurations: ``default`` (the full run), ``quick`` (fewer pairs, steps and seeds,
-#: half resolution only), ``smoke`` (the CI test) and ``study`` (the paired study: the
-#: default's data, ensemble and training, every arm of :data:`STUDY_ARMS` x 5 seeds, sized for
-#: <= 90 minutes on an idle 2-core machine). Running times: docs/mini_pipeline.md.
+#: half resolution only), ``smoke`` (the CI test, evaluated at quarter resolution) and
+#: ``study`` (the paired study: the default's data, ensemble and training, every arm of
+#: :data:`STUDY_ARMS` x 5 seeds, sized for <= 90 minutes on an idle 2-core machine). Running
+#: times: docs/mini_pipeline.md.
 PRESETS: dict[str, DemoConfig] = {
     "default": DemoConfig(),
     "study": DemoConfig(out="midas_study", methods=STUDY_ARMS, seeds=(0, 1, 2, 3, 4), study=True),
@@ -262,5 +263,6 @@ PRESETS: dict[str, DemoConfig] = {
         batch_size=2,
         workers=1,
         full_resolution=False,
+        eval_scale="quarter",
     ),
 }
