@@ -39,25 +39,23 @@ def _compile_share(worker: str, count: int, run_id: str) -> None:
     the other workers' shares and load them all from numba's on-disk cache.
 
     Compiling is most of a fresh checkout's test time (about a minute for every kernel and
-    dtype); left to the tests, each worker would compile every kernel itself. Worker 0 compiles
-    the fused paper target (the most expensive), the others share the rest. Each worker marks
-    its share done in a folder named for the run, and waits (at most ten minutes) for all marks
-    before its first test, so that no worker compiles what another one is compiling.
+    dtype); left to the tests, each worker would compile every kernel itself. The shares split
+    by dtype first (even workers float32, odd ones float64), then by kernel: a process that
+    compiles several kernels of one dtype compiles the helpers they share once. Each worker
+    marks its share done in a folder named for the run, and waits (at most ten minutes) for all
+    marks before its first test, so that no worker compiles what another one is compiling.
     """
     import tempfile
     import time
 
     from midas_loss.kernels.compile import KERNELS, compile_kernels
+    from midas_loss.kernels.runtime import KERNEL_DTYPES
 
     index = int(worker.removeprefix("gw"))
-    rest = KERNELS[1:]
-    if count == 1:
-        mine: tuple[str, ...] = KERNELS
-    elif index == 0:
-        mine = KERNELS[:1]
-    else:
-        mine = rest[index - 1 :: count - 1]
-    compile_kernels(mine)
+    kinds = len(KERNEL_DTYPES)
+    group = [i for i in range(count) if i % kinds == index % kinds]  # workers of my dtype
+    dtypes = KERNEL_DTYPES if count == 1 else KERNEL_DTYPES[index % kinds :: kinds]
+    compile_kernels(KERNELS[group.index(index) :: len(group)], dtypes)
     marks = os.path.join(tempfile.gettempdir(), f"midas-loss-compile-{run_id}")
     os.makedirs(marks, exist_ok=True)
     open(os.path.join(marks, worker), "w").close()
