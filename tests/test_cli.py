@@ -106,7 +106,8 @@ def test_python_dash_m_entry_point(tmp_path: Path) -> None:
     spec = write_ensemble(tmp_path)
     r = run_cli(
         generate_args(
-            lst, tmp_path, tmp_path / "o", spec, "--limit", "1", "--workers", "1", "--max-clusters", "4"
+            lst, tmp_path, tmp_path / "o", spec, "--limit", "1", "--max-clusters", "4",
+            "--workers", "0", "--target-device", "device",  # one process: the entry point is tested
         )
     )
     assert r.returncode == 0, r.stderr

@@ -1,11 +1,10 @@
 """The built wheel and sdist ship the adapter patches; an installed wheel applies them.
 
-Builds the wheel (``pip wheel --no-deps --no-build-isolation``) and the sdist from a copy of the
-source tree, checks that both hold the patch files byte for byte (the wheel, and the wheel built
-from the sdist, every package too),
-installs the wheel (not editable) into a fresh ``--system-site-packages`` venv, so torch is
-reused, and there applies, inspects and reverts the shipped patches on fake upstream checkouts
-without ``MIDAS_ADAPTERS_DIR``.
+Builds the sdist from a copy of the source tree and the wheel from the sdist (``pip wheel
+--no-deps --no-build-isolation``), checks that both hold the patch files byte for byte (the
+wheel every package too), installs the wheel (not editable) into a fresh
+``--system-site-packages`` venv, so torch is reused, and there applies, inspects and reverts
+the shipped patches on fake upstream checkouts without ``MIDAS_ADAPTERS_DIR``.
 """
 
 from __future__ import annotations
@@ -79,32 +78,26 @@ def test_wheel_ships_the_patches_and_applies_them(tmp_path: Path) -> None:
     shutil.copytree(ROOT, src, ignore=IGNORE)
     env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "MIDAS_ADAPTERS_DIR")}
     env["PIP_DISABLE_PIP_VERSION_CHECK"] = "1"
-    _run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "--no-index", "-q",
-          "-w", str(dist), "."], src, env)
+    # the sdist, then the wheel built from it (as `python -m build` and `pip install <sdist>` do):
+    # the wheel of a checkout holds the same files whenever the sdist holds every file it needs
     _run([sys.executable, "-c", f"from setuptools import build_meta; build_meta.build_sdist({str(dist)!r})"], src, env)
-    (wheel,) = dist.glob("*.whl")
     (sdist,) = dist.glob("*.tar.gz")
-
     shipped = {p.relative_to(ROOT / "adapters").as_posix(): p.read_bytes() for p in (ROOT / "adapters").glob("*/*.patch")}
     assert set(shipped) == {f"{name}/0001-midas-loss.patch" for name in REPOSITORIES}
-    with zipfile.ZipFile(wheel) as zf:
-        names = zf.namelist()
-        assert {rel: zf.read(f"midas_loss/adapters/patches/{rel}") for rel in shipped} == shipped
-        assert not [n for n in names if n.startswith("adapters/")]  # only under the package
     source = _packages([p.relative_to(ROOT).as_posix() for p in (ROOT / "midas_loss").rglob("__init__.py")])
-    assert _packages(names) == source  # the explicit package list of pyproject.toml names them all
     with tarfile.open(sdist) as tf:
         top = tf.getnames()[0].split("/")[0]
         got = {rel: tf.extractfile(f"{top}/adapters/{rel}").read() for rel in shipped}  # type: ignore[union-attr]
         tf.extractall(tmp_path / "sdist", **({"filter": "data"} if hasattr(tarfile, "data_filter") else {}))
     assert got == shipped
-    # what pip does with the sdist: its wheel holds the patches too
     _run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "--no-index", "-q",
-          "-w", str(tmp_path / "from_sdist"), "."], tmp_path / "sdist" / top, env)
-    (again,) = (tmp_path / "from_sdist").glob("*.whl")
-    with zipfile.ZipFile(again) as zf:
+          "-w", str(dist), "."], tmp_path / "sdist" / top, env)
+    (wheel,) = dist.glob("*.whl")
+    with zipfile.ZipFile(wheel) as zf:
+        names = zf.namelist()
         assert {rel: zf.read(f"midas_loss/adapters/patches/{rel}") for rel in shipped} == shipped
-        assert _packages(zf.namelist()) == source
+        assert not [n for n in names if n.startswith("adapters/")]  # only under the package
+    assert _packages(names) == source  # the explicit package list of pyproject.toml names them all
 
     venv = tmp_path / "venv"
     _run([sys.executable, "-m", "venv", "--without-pip", "--system-site-packages", str(venv)], tmp_path, env)
