@@ -105,7 +105,7 @@ def test_unsafe_checkpoint_is_refused_and_the_given_conversion_works(tmp_path: P
     data = torch.load(path, weights_only=True)
     data["args"] = argparse.Namespace(lr=0.001)  # an object safe loading refuses
     torch.save(data, path)
-    with pytest.raises(ValueError, match="refuses .*Unsupported global.*argparse.Namespace") as err:
+    with pytest.raises(ValueError, match=r"refuses .*Unsupported global.*argparse\.Namespace") as err:
         _assert_loads(path, "gwcnet", weights, tmp_path)
     message = str(err.value)
     code = message.split('python -c "', 1)[1].rsplit('"', 1)[0]
@@ -126,7 +126,7 @@ def test_no_known_key_lists_the_keys_found(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match=r"no state dict under 'state_dict' \(nor 'model'\).*keys 'test_loss'"):
         psmnet.member(tmp_path / "testinformation.tar", repo=make_repo(tmp_path, "psmnet"), maxdisp=D)
     torch.save({"model": [1, 2]}, tmp_path / "b.ckpt")
-    with pytest.raises(ValueError, match="expected a state dict under 'model'.*found a list"):
+    with pytest.raises(ValueError, match=r"expected a state dict under 'model'.*found a list"):
         load_state_dict(tmp_path / "b.ckpt", "model")
     assert CHECKPOINT_KEYS == ("state_dict", "model")
 
@@ -158,9 +158,9 @@ def test_files_that_are_not_checkpoints(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="is not a torch checkpoint"):
         load_checkpoint(tmp_path / "junk.tar")
     (tmp_path / "empty.tar").write_bytes(b"")
-    with pytest.raises(ValueError, match="torch.load cannot read .*empty.tar"):
+    with pytest.raises(ValueError, match=r"torch\.load cannot read .*empty\.tar"):
         load_checkpoint(tmp_path / "empty.tar")
     path, _ = _train_and_save(tmp_path, "gwcnet", "smoothl1")
     (tmp_path / "cut.ckpt").write_bytes(path.read_bytes()[:1000])  # a truncated zip file
-    with pytest.raises(ValueError, match="torch.load cannot read .*cut.ckpt"):
+    with pytest.raises(ValueError, match=r"torch\.load cannot read .*cut\.ckpt"):
         load_checkpoint(tmp_path / "cut.ckpt")

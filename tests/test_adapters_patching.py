@@ -205,7 +205,7 @@ def test_revert_restores_a_partial_apply(fake: tuple[Path, str], capsys: pytest.
     assert (st.state, st.applied, st.upstream) == ("partially applied", ("lf.py",), ("main.py",))
     assert main(["status", "pcwnet", str(repo)]) == 0
     assert capsys.readouterr().out.splitlines() == ["partially applied", "applied to: lf.py", "not applied to: main.py"]
-    with pytest.raises(ValueError, match="partially applied .* run `python -m midas_loss.adapters revert"):
+    with pytest.raises(ValueError, match=r"partially applied .* run `python -m midas_loss\.adapters revert"):
         apply_patches("pcwnet", str(repo), echo=lambda s: None)
     assert main(["revert", "pcwnet", str(repo)]) == 0
     assert "reverted the pcwnet patches in lf.py" in capsys.readouterr().out
@@ -229,7 +229,7 @@ def test_revert_names_the_files_to_restore_by_hand(
     assert "main.py in" in captured.err and hint in captured.err
     assert (repo / "lf.py").read_bytes() == b"a = 1\n"
     assert b"other=None" in (repo / "main.py").read_bytes()  # the user's file is left alone
-    with pytest.raises(ValueError, match="git apply --check failed.*local changes in main.py conflict"):
+    with pytest.raises(ValueError, match=r"git apply --check failed.*local changes in main\.py conflict"):
         apply_patches("pcwnet", str(repo), force=True, echo=lambda s: None)
     subprocess.run(hint.split(), check=True)  # the command the message gives
     assert patching.status("pcwnet", str(repo)) == "not applied"

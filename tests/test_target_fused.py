@@ -249,5 +249,5 @@ def test_argument_errors_as_unfused(kw: dict, match: str) -> None:
     disp = labels_of(1, 2, 3, 16)
     with pytest.raises(ValueError, match=f"^{match}: "):
         midas_target(members, disp, backend="numba", **kw)
-    with pytest.raises(ValueError, match='backend: "numba" takes float32/float64 CPU tensors, got torch.float16'):
+    with pytest.raises(ValueError, match=r'backend: "numba" takes float32/float64 CPU tensors, got torch\.float16'):
         midas_target(members, disp.half(), backend="numba")
