@@ -4,7 +4,8 @@ Builds the sdist from a copy of the source tree and the wheel from the sdist (``
 --no-deps --no-build-isolation``), checks that both hold the patch files byte for byte (the
 wheel every package too), installs the wheel (not editable) into a fresh
 ``--system-site-packages`` venv, so torch is reused, and there applies, inspects and reverts
-the shipped patches on fake upstream checkouts without ``MIDAS_ADAPTERS_DIR``.
+the shipped patches on fake upstream checkouts without ``MIDAS_ADAPTERS_DIR``, and checks a
+target cache against a GwcNet training list with the installed ``check`` command.
 """
 
 from __future__ import annotations
@@ -20,9 +21,11 @@ import zipfile
 from pathlib import Path
 
 import pytest
+from test_adapters_cache import SAMPLES, _write
 from test_adapters_patching import upstream_fake
 
 from midas_loss.adapters.repositories import REPOSITORIES
+from midas_loss.io import write_filelist
 
 ROOT = Path(__file__).resolve().parents[1]
 IGNORE = shutil.ignore_patterns(".git", "build", "dist", "*.egg-info", "__pycache__", ".*_cache", ".hypothesis",
@@ -32,6 +35,8 @@ SCRIPT = r"""
 import contextlib, io, json, runpy, sys
 import midas_loss
 from midas_loss.adapters import patching
+
+REPOS, CHECK = (json.loads(a) for a in sys.argv[1:3])  # before run() rewrites sys.argv
 
 def run(argv, module=False):
     out, err = io.StringIO(), io.StringIO()
@@ -48,7 +53,7 @@ def run(argv, module=False):
     return [code, out.getvalue(), err.getvalue()]
 
 result = {"file": midas_loss.__file__, "patch_dir": str(patching.patch_dir()), "runs": {}}
-for name, repo in json.loads(sys.argv[1]).items():
+for name, repo in REPOS.items():
     result["runs"][name] = [
         run(["apply", name, repo], module=True),
         run(["apply", name, repo, "--force"], module=True),
@@ -56,6 +61,7 @@ for name, repo in json.loads(sys.argv[1]).items():
         run(["revert", name, repo, "--force"]),
         run(["status", name, repo]),
     ]
+result["check"] = run(CHECK, module=True)
 print(json.dumps(result))
 """
 
@@ -111,7 +117,15 @@ def test_wheel_ships_the_patches_and_applies_them(tmp_path: Path) -> None:
         for name in REPOSITORIES
     }
     before = {name: {p: p.read_bytes() for p in Path(repo).rglob("*.py")} for name, repo in repos.items()}
-    out = _run([str(python), "-c", SCRIPT, json.dumps(repos)], tmp_path, env).stdout
+    # a GwcNet-style training list and its cache, for `python -m midas_loss.adapters check`
+    cache, gwcnet = tmp_path / "cache", tmp_path / "GwcNet"
+    for _, gwc, _ in SAMPLES:
+        _write(cache, gwc, 1.0)
+    (gwcnet / "filenames").mkdir(parents=True)
+    rows = [(g.replace("disparity", "frames_finalpass").replace(".pfm", ".png"),) * 2 + (g,) for _, g, _ in SAMPLES]
+    write_filelist(gwcnet / "filenames" / "sceneflow_train.txt", rows)
+    check = ["check", "gwcnet", str(gwcnet), "--midas-cache", str(cache)]
+    out = _run([str(python), "-c", SCRIPT, json.dumps(repos), json.dumps(check)], tmp_path, env).stdout
     result = json.loads(out.splitlines()[-1])
     site = venv.resolve()
     assert Path(result["file"]).resolve().is_relative_to(site), result["file"]  # the wheel, not the checkout
@@ -124,3 +138,5 @@ def test_wheel_ships_the_patches_and_applies_them(tmp_path: Path) -> None:
         assert reverted[0] == 0 and "reverted the" in reverted[1], reverted
         assert status_after == [0, "not applied\n", ""]
         assert {p: p.read_bytes() for p in Path(repo).rglob("*.py")} == before[name]
+    code, stdout, _ = result["check"]
+    assert code == 0 and "3 training samples, all cached" in stdout, result["check"]
