@@ -164,7 +164,11 @@ def typed_list(arrays: list[np.ndarray]) -> Any:
     Kernels that take a variable number of member volumes receive them this way: one compiled
     signature whatever their number, and no stacked copy.
     """
-    out = numba_module().typed.List()
-    for a in arrays:
-        out.append(a)
+    from .lists import append, start_list  # imports numba
+
+    if not arrays:
+        raise ValueError("arrays: expected at least one array, got none")
+    out = start_list(arrays[0])
+    for a in arrays[1:]:
+        append(out, a)
     return out
