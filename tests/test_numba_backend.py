@@ -88,3 +88,16 @@ def test_import_and_command_line_stay_light() -> None:
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"
+
+
+def test_typed_list_keeps_order_and_refuses_nothing() -> None:
+    import numpy as np
+    import pytest
+
+    from midas_loss.kernels.runtime import typed_list
+
+    arrays = [np.full((1, 2, 1, 1), float(i), np.float32) for i in range(3)]
+    out = typed_list(arrays)
+    assert len(out) == 3 and [float(a[0, 0, 0, 0]) for a in out] == [0.0, 1.0, 2.0]
+    with pytest.raises(ValueError, match="arrays: expected at least one array"):
+        typed_list([])
