@@ -5,6 +5,8 @@ Deliberately naive: Python loops over pixels and bins, numpy arithmetic, scikit-
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 
@@ -14,9 +16,21 @@ def algorithm1(
     """Algorithm 1 of MIDAS, literally, on one pixel's distribution (1-D array).
 
     ``sub(a, b)`` computes ``a - b`` (default: numpy in the array's dtype); pass one that rounds
-    like another dtype to emulate its arithmetic.
+    like another dtype to emulate its arithmetic. Memoized without ``sub`` (a test's torch and
+    numba cases draw the same inputs).
     """
-    sub = sub or (lambda a, b: a - b)
+    if sub is None:
+        arr = np.ascontiguousarray(p)
+        return list(_algorithm1(arr.tobytes(), arr.dtype.str, float(eps), float(sigma)))
+    return _algorithm1_loop(p, eps, sigma, sub)
+
+
+@functools.lru_cache(maxsize=1 << 16)
+def _algorithm1(data: bytes, dtype: str, eps: float, sigma: float) -> tuple[tuple[float, float, float], ...]:
+    return tuple(_algorithm1_loop(np.frombuffer(data, dtype=dtype), eps, sigma, lambda a, b: a - b))
+
+
+def _algorithm1_loop(p: np.ndarray, eps: float, sigma: float, sub) -> list[tuple[float, float, float]]:
     p = np.array(p, copy=True)
     d_all = np.arange(p.shape[0], dtype=np.float64)
     modes = []
@@ -77,12 +91,32 @@ def cluster_reference(
 
     ``points`` are the member modes (w, mu, b) in member order; points with w <= 0 are ignored.
     Returns the fused clusters, label cluster first, then by descending total weight (ties:
-    smaller mean mu first).
+    smaller mean mu first). Memoized: a test's torch and numba cases draw the same inputs
+    (tests/conftest.py) and share the result.
     """
+    return list(
+        _cluster_reference(
+            tuple(tuple(float(v) for v in p) for p in points), float(label), int(num_bins), float(radius),
+            int(min_pts), float(label_weight), float(label_scale), bool(drop_noise),
+        )
+    )
+
+
+@functools.lru_cache(maxsize=1 << 16)
+def _cluster_reference(
+    points: tuple[tuple[float, float, float], ...],
+    label: float,
+    num_bins: int,
+    radius: float,
+    min_pts: int,
+    label_weight: float,
+    label_scale: float,
+    drop_noise: bool,
+) -> tuple[tuple[float, float, float], ...]:
     from sklearn.cluster import DBSCAN
 
     if not np.isfinite(label) or not (0 <= label < num_bins):
-        return []
+        return ()
     pts = [p for p in points if p[0] > 0] + [(label_weight, label, label_scale)]
     arr = np.array(pts, dtype=np.float64)
     labels = DBSCAN(eps=radius, min_samples=min_pts).fit(arr[:, 1:2]).labels_
@@ -102,4 +136,4 @@ def cluster_reference(
             mean[1] = label
         fused.append((is_label, sub[:, 0].sum(), mean))
     fused.sort(key=lambda t: (not t[0], -t[1], t[2][1]))
-    return [tuple(float(v) for v in t[2]) for t in fused]
+    return tuple(tuple(float(v) for v in t[2]) for t in fused)

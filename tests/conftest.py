@@ -18,15 +18,30 @@ settings.register_profile("explore", max_examples=200, print_blob=True)
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
 
 
+#: Ids of the ``backend`` parameter (tests/_backends.py).
+_BACKEND_IDS = ("torch", "numba")
+
+
+def _seed_key(node: pytest.Item) -> str:
+    """The node id, less the ``backend`` parameter's id: a test's torch and numba cases draw
+    the same random inputs (so they are compared on the same data, and a memoized reference
+    is computed once for both)."""
+    callspec = getattr(node, "callspec", None)
+    if callspec is None or "backend" not in callspec.params:
+        return node.nodeid
+    name, _, ids = node.nodeid.partition("[")
+    return name + "[" + "-".join(p for p in ids.rstrip("]").split("-") if p not in _BACKEND_IDS) + "]"
+
+
 @pytest.fixture(autouse=True)
 def _seeded(request: pytest.FixtureRequest) -> None:
-    """Every test starts from random state fixed by its own name: torch's and Python's global
-    generators, and a test module's ``RNG`` (a numpy Generator) when it has one. A test's inputs
-    then do not depend on which tests ran before it in the same process (pytest-xdist shares
-    the tests out among processes in no fixed order)."""
+    """Every test starts from random state fixed by its own name (:func:`_seed_key`): torch's
+    and Python's global generators, and a test module's ``RNG`` (a numpy Generator) when it has
+    one. A test's inputs then do not depend on which tests ran before it in the same process
+    (pytest-xdist shares the tests out among processes in no fixed order)."""
     import torch  # here, not at the top: pytest-xdist's controller process runs no test
 
-    seed = zlib.crc32(request.node.nodeid.encode())
+    seed = zlib.crc32(_seed_key(request.node).encode())
     torch.manual_seed(seed)
     random.seed(seed)
     module = request.module
