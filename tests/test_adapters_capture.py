@@ -353,27 +353,41 @@ def test_capture_errors(tmp_path: Path) -> None:
 # --------------------------------------------------------------------------- DataParallel
 
 
-class _ThreadedReplicas(nn.Module):
-    """Mimics nn.DataParallel on the CPU: one thread per (fake) device on a slice of the batch,
-    outputs concatenated in device order. Device 1 is made to record before device 0."""
+#: The fake device index of the current thread (``ThreadedReplicas`` sets it per replica).
+FAKE_DEVICE = threading.local()
 
-    def __init__(self, module: nn.Module, devices: int = 2) -> None:
+
+def fake_device_key(t: torch.Tensor) -> tuple[str, int]:
+    """Stands in for the capture's ``_device_key``: the thread's fake device."""
+    return "fake", getattr(FAKE_DEVICE, "index", 0)
+
+
+class ThreadedReplicas(nn.Module):
+    """Mimics nn.DataParallel on the CPU: one thread per (fake) device on a ``torch.chunk`` slice
+    of the batch (DataParallel's split), outputs concatenated in device order. Device 0 records
+    after the last device; with ``serial`` each device waits for the next one (the last runs
+    first), else devices 1 .. n-1 run concurrently."""
+
+    def __init__(self, module: nn.Module, devices: int = 2, *, serial: bool = False) -> None:
         super().__init__()
         self.module = module
         self.devices = devices
+        self.serial = serial
 
     def forward(self, left: torch.Tensor, right: torch.Tensor) -> list[torch.Tensor]:
         chunks = list(zip(left.chunk(self.devices), right.chunk(self.devices), strict=True))
         results: list[object] = [None] * len(chunks)
-        done_last = threading.Event()
+        done = [threading.Event() for _ in chunks]
+        last = len(chunks) - 1
 
         def run(i: int) -> None:
-            _FAKE.index = i
-            if i == 0:
-                done_last.wait(10)
+            FAKE_DEVICE.index = i
+            if self.serial and i < last:
+                done[i + 1].wait(10)
+            elif i == 0 and last > 0:
+                done[last].wait(10)
             results[i] = self.module(*chunks[i])
-            if i == len(chunks) - 1:
-                done_last.set()
+            done[i].set()
 
         threads = [threading.Thread(target=run, args=(i,)) for i in range(len(chunks))]
         for t in threads:
@@ -383,13 +397,6 @@ class _ThreadedReplicas(nn.Module):
         return [torch.cat(parts, 0) for parts in zip(*results, strict=True)]  # type: ignore[call-overload]
 
 
-_FAKE = threading.local()
-
-
-def _fake_key(t: torch.Tensor) -> tuple[str, int]:
-    return "fake", getattr(_FAKE, "index", 0)
-
-
 def test_dataparallel_records_keyed_by_device(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     net, module = load(tmp_path, "gwcnet")
     net.train()
@@ -397,8 +404,8 @@ def test_dataparallel_records_keyed_by_device(tmp_path: Path, monkeypatch: pytes
     with capture_volumes(net, module, "disparity_regression") as single:
         ref_out = net(left, right)
         ref = single.volumes()
-    monkeypatch.setattr(capture_mod, "_device_key", _fake_key)
-    dp = _ThreadedReplicas(net)
+    monkeypatch.setattr(capture_mod, "_device_key", fake_device_key)
+    dp = ThreadedReplicas(net)
     with capture_volumes(dp, module, "disparity_regression") as cap:
         out = dp(left, right)
         with cap._lock:
@@ -414,14 +421,14 @@ def test_dataparallel_records_keyed_by_device(tmp_path: Path, monkeypatch: pytes
 def test_replica_hook_clears_only_its_device(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     net, module = load(tmp_path, "gwcnet")
     net.train()
-    monkeypatch.setattr(capture_mod, "_device_key", _fake_key)
+    monkeypatch.setattr(capture_mod, "_device_key", fake_device_key)
     cap = capture_volumes(net, module, "disparity_regression")
     left, right = pair(b=2)
-    _FAKE.index = 1
+    FAKE_DEVICE.index = 1
     cap._active += 1  # as if the DataParallel wrapper's forward were running
     net(left[:1], right[:1])
     net._is_replica = True  # type: ignore[attr-defined]
-    _FAKE.index = 0
+    FAKE_DEVICE.index = 0
     net(left[1:], right[1:])
     with cap._lock:
         assert len(cap._records[("fake", 1)]) == 4 and len(cap._records[("fake", 0)]) == 4
@@ -443,8 +450,8 @@ def test_threads_do_not_lose_records(tmp_path: Path, monkeypatch: pytest.MonkeyP
     """Many concurrent replicas; every one's records arrive, in device order."""
     net, module = load(tmp_path, "gwcnet")
     net.train()
-    monkeypatch.setattr(capture_mod, "_device_key", _fake_key)
-    dp = _ThreadedReplicas(net, devices=4)
+    monkeypatch.setattr(capture_mod, "_device_key", fake_device_key)
+    dp = ThreadedReplicas(net, devices=4)
     left, right = pair(b=4)
     with capture_volumes(dp, module, "disparity_regression") as cap:
         dp(left, right)

@@ -10,12 +10,11 @@ with two or more CUDA devices.
 
 from __future__ import annotations
 
-import threading
 from pathlib import Path
 
 import pytest
 import torch
-from test_adapters_capture import load, pair
+from test_adapters_capture import ThreadedReplicas, fake_device_key, load, pair
 from torch import nn
 
 from midas_loss.adapters import GWCNET_LAYOUT, PCWNET_LAYOUT, replica_loss
@@ -24,42 +23,6 @@ from midas_loss.adapters import loss as loss_mod
 from midas_loss.adapters.training import TrainingAdapter
 
 D = 8
-_FAKE = threading.local()
-
-
-def _fake_key(t: torch.Tensor) -> tuple[str, int]:
-    return "fake", getattr(_FAKE, "index", 0)
-
-
-class _Replicas(nn.Module):
-    """One thread per fake device on ``torch.chunk`` slices of the batch (DataParallel's split);
-    the last device runs first; outputs gathered in device order."""
-
-    def __init__(self, module: nn.Module, devices: int) -> None:
-        super().__init__()
-        self.module = module
-        self.devices = devices
-
-    def forward(self, left: torch.Tensor, right: torch.Tensor) -> list[torch.Tensor]:
-        chunks = list(zip(left.chunk(self.devices), right.chunk(self.devices), strict=True))
-        results: list[object] = [None] * len(chunks)
-        turn = [threading.Event() for _ in chunks]
-
-        def run(i: int) -> None:
-            _FAKE.index = i
-            if i < len(chunks) - 1:
-                turn[i + 1].wait(10)
-            results[i] = self.module(*chunks[i])
-            turn[i].set()
-
-        threads = [threading.Thread(target=run, args=(i,)) for i in range(len(chunks))]
-        for t in threads:
-            t.start()
-        for t in threads:
-            t.join()
-        return [torch.cat(parts, 0) for parts in zip(*results, strict=True)]  # type: ignore[call-overload]
-
-
 def _labels(b: int, h: int, w: int, seed: int = 3) -> tuple[torch.Tensor, torch.Tensor]:
     """Disparities (some outside 0 < d < D) and targets: a label slot, a second mode, pixels
     without any weight (invalid for both presets) and weights summing to 0.5 (invalid for the
@@ -116,8 +79,8 @@ def test_per_replica_loss_equals_the_single_device_loss(
         return real(lay, vols, d, m, t, **kw)  # type: ignore[arg-type]
 
     monkeypatch.setattr(loss_mod, "volume_loss", spy)
-    monkeypatch.setattr(capture_mod, "_device_key", _fake_key)
-    got, grads = _step(_Replicas(net, devices=3), net, module, layout, **kwargs)
+    monkeypatch.setattr(capture_mod, "_device_key", fake_device_key)
+    got, grads = _step(ThreadedReplicas(net, devices=3, serial=True), net, module, layout, **kwargs)
     assert seen == [(n, -1 if kwargs["loss"] == "laplacian" else n) for n in (2, 2, 1)]
     assert abs(got - ref) <= 1e-6 * abs(ref)
     for a, b in zip(grads, ref_grads, strict=True):
@@ -164,8 +127,8 @@ def test_dme_is_estimated_per_replica(tmp_path: Path, monkeypatch: pytest.Monkey
         net(left, right)
         ref = dme(ad.capture.volumes()[-1])
     ad.remove()
-    monkeypatch.setattr(capture_mod, "_device_key", _fake_key)
-    model = _Replicas(net, devices=2)
+    monkeypatch.setattr(capture_mod, "_device_key", fake_device_key)
+    model = ThreadedReplicas(net, devices=2, serial=True)
     ad = TrainingAdapter(model, GWCNET_LAYOUT, module, "disparity_regression", "function", loss="smoothl1", estimator="dme")
     with torch.no_grad():
         out = model(left, right)[-1]
