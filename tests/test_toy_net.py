@@ -6,7 +6,12 @@ import numpy as np
 import pytest
 import torch
 
-from midas_loss.toy.net import TinyStereoNet, _concat_volume, _groupwise_correlation
+from midas_loss.toy.net import (
+    TinyStereoNet,
+    _concat_volume,
+    _groupwise_correlation,
+    _resize_trilinear,
+)
 
 
 def _ref_gwc(left: np.ndarray, right: np.ndarray, nd: int, groups: int) -> np.ndarray:
@@ -49,6 +54,36 @@ def test_cost_volume_gradcheck() -> None:
     right = torch.randn(1, 4, 2, 5, generator=g, dtype=torch.float64, requires_grad=True)
     assert torch.autograd.gradcheck(lambda a, b: _groupwise_correlation(a, b, 3, 2), (left, right))
     assert torch.autograd.gradcheck(lambda a, b: _concat_volume(a, b, 3), (left, right))
+
+
+@pytest.mark.parametrize(
+    ("shape", "size", "keep"),
+    [
+        ((2, 1, 12, 16, 32), (48, 64, 128), None),  # the output layer, x4
+        ((1, 1, 13, 63, 93), (52, 252, 372), (50, 250, 370)),  # x4, cropped (odd sizes)
+        ((2, 4, 6, 8, 16), (12, 16, 32), None),  # the hourglass, x2
+        ((2, 3, 7, 4, 9), (13, 8, 17), None),  # odd sizes, scale not a power of 2
+        ((1, 2, 3, 5, 2), (3, 5, 2), None),  # identity
+    ],
+)
+def test_separable_resize_is_trilinear_interpolation(
+    shape: tuple[int, ...], size: tuple[int, int, int], keep: tuple[int, int, int] | None
+) -> None:
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(*shape, dtype=torch.float64, generator=g, requires_grad=True)
+    ref = torch.nn.functional.interpolate(x, size=size, mode="trilinear", align_corners=False)
+    if keep is not None:
+        ref = ref[..., : keep[0], : keep[1], : keep[2]]
+    got = _resize_trilinear(x, size, keep)
+    assert got.shape == ref.shape and got.is_contiguous()
+    torch.testing.assert_close(got, ref, rtol=0, atol=1e-12)
+    w = torch.randn(ref.shape, dtype=torch.float64, generator=g)
+    (g_ref,) = torch.autograd.grad((ref * w).sum(), x)
+    (g_got,) = torch.autograd.grad((got * w).sum(), x)
+    torch.testing.assert_close(g_got, g_ref, rtol=0, atol=1e-12)
+    f32 = _resize_trilinear(x.detach().float(), size, keep)
+    assert f32.dtype == torch.float32
+    torch.testing.assert_close(f32, ref.detach().float(), rtol=1e-5, atol=1e-5)
 
 
 @pytest.mark.parametrize("arch", ["gwc", "concat"])

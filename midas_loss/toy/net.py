@@ -112,6 +112,45 @@ def _concat_volume(left: Tensor, right: Tensor, num_disp: int) -> Tensor:
     return torch.cat([lv, shifted], dim=1)
 
 
+def _linear_weights(n_out: int, n_in: int, device: torch.device, dtype: torch.dtype) -> Tensor:
+    """(n_out, n_in) matrix of 1-D linear interpolation with ``align_corners=False`` (the rule
+    of ``F.interpolate``: source ``(i + 0.5) * n_in / n_out - 0.5``, clamped at 0, and
+    replicated at the far edge)."""
+    i = torch.arange(n_out, device=device, dtype=torch.float64)
+    src = ((i + 0.5) * (n_in / n_out) - 0.5).clamp(min=0.0)
+    i0 = src.floor().long().clamp(max=n_in - 1)
+    i1 = (i0 + 1).clamp(max=n_in - 1)
+    frac = src - i0
+    rows = torch.arange(n_out, device=device)
+    a = torch.zeros(n_out, n_in, device=device, dtype=torch.float64)
+    a.index_put_((rows, i0), 1.0 - frac, accumulate=True)
+    a.index_put_((rows, i1), frac, accumulate=True)
+    return a.to(dtype)
+
+
+def _resize_trilinear(
+    x: Tensor, size: tuple[int, int, int], keep: tuple[int, int, int] | None = None
+) -> Tensor:
+    """``F.interpolate(x, size=size, mode="trilinear", align_corners=False)``, cropped to the
+    first ``keep`` (default ``size``) entries of each axis, as three small matrix products.
+
+    Trilinear interpolation is separable, and on CPU the products and their backward are
+    several times faster than ``upsample_trilinear3d`` (docs/performance.md); the cropped part
+    is never computed, and the result is contiguous.
+
+    Shape:
+        - x: (B, C, d, h, w)
+        - output: (B, C, *keep)
+    """
+    d, h, w = x.shape[-3:]
+    a_d, a_h, a_w = (
+        _linear_weights(n_out, n_in, x.device, x.dtype)[:k]
+        for n_out, n_in, k in zip(size, (d, h, w), keep or size, strict=True)
+    )
+    y = torch.matmul(a_h, x @ a_w.T)  # (B, C, d, H, W)
+    b, c, _, hh, ww = y.shape
+    return torch.matmul(a_d, y.reshape(b, c, d, hh * ww)).view(b, c, -1, hh, ww)
+
 class TinyStereoNet(nn.Module):
     """Tiny cost-volume stereo network returning probability volumes.
 
@@ -235,14 +274,16 @@ class TinyStereoNet(nn.Module):
             x = F.pad(x, (0, pw, 0, ph), mode="replicate")
         feats = self.features(x)
         fl, fr = feats[:b], feats[b:]
-        cost = self._cost(fl, fr)
+        # channels-last 3-D volumes: the CPU convolutions (forward and backward) run ~1.2x
+        # faster on them (docs/performance.md); the values are the same.
+        cost = self._cost(fl, fr).contiguous(memory_format=torch.channels_last_3d)
         pre = self.pre(cost)
         down = self.down(pre)
-        up = F.interpolate(down, size=pre.shape[-3:], mode="trilinear", align_corners=False)
+        up = _resize_trilinear(down, pre.shape[-3:])
         y = F.relu(pre + self.up(up))
         y = self.classify(self.post(y))  # (B, 1, D4, H/4, W/4)
-        y = F.interpolate(y, scale_factor=4, mode="trilinear", align_corners=False)
-        logits = y[:, 0, : self.max_disp, :h, :w]
+        d4, h4, w4 = y.shape[-3:]
+        logits = _resize_trilinear(y, (4 * d4, 4 * h4, 4 * w4), (self.max_disp, h, w))[:, 0]
         acc = torch.promote_types(logits.dtype, torch.float32)
         prob = torch.softmax(logits.to(acc), dim=1).to(logits.dtype)
         if return_logits:
