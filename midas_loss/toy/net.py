@@ -34,6 +34,11 @@ __all__ = ["Arch", "InputRange", "TinyStereoNet"]
 Arch = Literal["gwc", "concat"]
 InputRange = Literal["unit", "imagenet"]
 
+#: Memory format of the 3-D volumes: the CPU convolutions (forward and backward) run faster on
+#: channels-last volumes (docs/performance.md, ``benchmarks/toy_net_layers.py``); the values
+#: are the same.
+_VOLUME_FORMAT = torch.channels_last_3d
+
 _IMAGENET_MEAN = (0.485, 0.456, 0.406)
 _IMAGENET_STD = (0.229, 0.224, 0.225)
 
@@ -274,9 +279,7 @@ class TinyStereoNet(nn.Module):
             x = F.pad(x, (0, pw, 0, ph), mode="replicate")
         feats = self.features(x)
         fl, fr = feats[:b], feats[b:]
-        # channels-last 3-D volumes: the CPU convolutions (forward and backward) run ~1.2x
-        # faster on them (docs/performance.md); the values are the same.
-        cost = self._cost(fl, fr).contiguous(memory_format=torch.channels_last_3d)
+        cost = self._cost(fl, fr).contiguous(memory_format=_VOLUME_FORMAT)
         pre = self.pre(cost)
         down = self.down(pre)
         up = _resize_trilinear(down, pre.shape[-3:])
