@@ -194,19 +194,22 @@ def test_property_weights_partition_mass(backend: str, values: list[float]) -> N
 
 @needs_numba
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-@pytest.mark.parametrize("max_modes", [None, 1, 4])
-def test_backends_agree(dtype: torch.dtype, max_modes: int | None) -> None:
+@pytest.mark.parametrize("max_modes", [None, 1, 4, 12])
+def test_backends_agree_bit_for_bit(dtype: torch.dtype, max_modes: int | None) -> None:
     g = torch.Generator().manual_seed(7)
     vol = torch.rand(2, 96, 9, 11, generator=g, dtype=dtype)
     vol = vol * (torch.rand(vol.shape, generator=g, dtype=dtype) < 0.6)  # exact zeros and flats
     vol = torch.cat([vol, (vol * 16).round() / 16], 0)  # many ties
+    vol[0, :, 0, :3] = 0  # pixels without mass
+    counts = count_modes(vol, backend="torch")
+    assert int(counts.max()) > 32 and int(counts.min()) == 0  # the kernel's three sorts are used
     a = find_modes(vol, max_modes=max_modes, backend="torch")
     b = find_modes(vol, max_modes=max_modes, backend="numba")
     assert a.shape == b.shape and a.dtype == b.dtype
-    # Same modes (identical emptiness and slots), values to the rounding of the sums.
-    assert torch.equal(a[:, :, 0] > 0, b[:, :, 0] > 0)
-    torch.testing.assert_close(a, b, rtol=0, atol=1e-9 if dtype == torch.float64 else 2e-6)  # prefix-sum rounding
-    assert torch.equal(count_modes(vol, backend="torch"), count_modes(vol, backend="numba"))
+    # The kernel adds the prefix sums and evaluates the interval formulas in the torch code's
+    # order: the same bits, not only the same modes.
+    assert torch.equal(a, b)
+    assert torch.equal(counts, count_modes(vol, backend="numba"))
 
 
 @pytest.mark.parametrize("backend", BACKENDS)

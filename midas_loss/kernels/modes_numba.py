@@ -3,20 +3,23 @@
 The same parallel form as the torch code in :mod:`midas_loss.modes` (see its docstring for
 the proof that it equals the paper's loop), for blocks of :data:`BLOCK` pixels of a row:
 
-1. copy the block's bins into a contiguous buffer;
+1. copy the block's bins into a contiguous buffer (from a copy of the whole row, read in runs
+   of W contiguous elements);
 2. in passes vectorized across the block's pixels, find for every bin where a left walk from
    it stops (the start of the ascending run ending there), where a right walk stops (the end
    of the descending run starting there), and whether it is a peak (``p > eps``, left edge not
    descending, right edge not ascending; kept as 64-bit sets);
-3. per pixel, list its peaks (the set bits) with their hills ``[L, R]``; a strict valley shared by two
+3. float64 prefix sums of ``p`` and ``d * p``, vectorized across the block;
+4. per pixel, list its peaks (the set bits) with their hills ``[L, R]``; a strict valley shared by two
    neighbouring hills goes to the peak extracted first (the higher one; on a tie the left one,
    as ``argmax`` returns the first maximum); order the peaks by value, descending, ties to the
-   smaller bin (a stable sort), and compute ``w``, ``mu`` and ``b`` of the first K intervals by
-   direct float64 sums.
+   smaller bin (a stable sort), and compute ``w``, ``mu`` and ``b`` of the first K intervals from
+   the prefix sums with the torch code's formulas (``b`` splits the interval at ``floor(mu)``).
 
 The edge and peak tests run in the input's dtype (``eps`` and ``sigma`` are cast to it, as
 torch casts a Python scalar), so the peaks and hills are bit-for-bit those of the torch code
-and the loop. Parallel over the B * H image rows. Steps 1-3 of one block are
+and the loop; the prefix sums are added, and the interval formulas evaluated, in the torch
+code's order, so on CPU the modes are the torch code's bit for bit too. Parallel over the B * H image rows. Steps 1-4 of one block are
 :func:`_block_modes`, shared with the fused target kernel (:mod:`.target_numba`).
 """
 
@@ -67,18 +70,85 @@ for _i in range(64):
 
 
 @njit(inline="always")
-def _block_modes(
-    x, b, h, w0, cols, nj, eps, sigma, k, buf, lmap, rmap, bits, start, lo, hi, key, order, res, kept, table
-):  # pragma: no cover - compiled
-    """Steps 1-3 for ``nj <= block`` pixels of row ``(b, h)``: columns ``w0 .. w0 + nj - 1`` when
+def _load_row(x, b, h, lines, i):  # pragma: no cover - compiled
+    """Copy the bins of row ``(b, h)`` of ``x`` (B, D, H, W) to ``lines[i, :, 0, :]``.
+
+    The blocks then read their bins from this copy. Read straight from the volume, a block
+    touches D cache lines H * W elements apart, too many streams for the hardware
+    prefetchers; the whole row is read in D runs of W contiguous elements instead.
+    """
+    nd = x.shape[1]
+    nw = x.shape[3]
+    for m in range(nd):
+        for w in range(nw):
+            lines[i, m, 0, w] = x[b, m, h, w]
+
+
+@njit(inline="always")
+def _merge_sort_descending(key, n, order, spare):  # pragma: no cover - compiled
+    """``order[:n]``: the indices 0..n-1 by ``key`` descending, ties in index order (a stable
+    bottom-up merge sort, O(n log n); ``spare`` is scratch of at least n entries)."""
+    for i in range(n):
+        order[i] = i
+    src = order
+    dst = spare
+    in_order = True  # whether ``src`` is ``order``
+    width = 1
+    while width < n:
+        for i in range(0, n, 2 * width):
+            mid = min(i + width, n)
+            end = min(i + 2 * width, n)
+            a = i
+            c = mid
+            for o in range(i, end):
+                if c < end and (a >= mid or key[src[c]] > key[src[a]]):
+                    dst[o] = src[c]
+                    c += 1
+                else:
+                    dst[o] = src[a]
+                    a += 1
+        src, dst = dst, src
+        in_order = not in_order
+        width *= 2
+    if not in_order:
+        for i in range(n):
+            order[i] = src[i]
+
+
+@njit(inline="always")
+def _modes_scratch(nd, block, like):  # pragma: no cover - compiled
+    """One thread's scratch for :func:`_block_modes` at D = ``nd``, ``block`` pixels, the dtype
+    of the array ``like``: ``buf`` (D + 2, block), ``maps`` (2, D, block) int32 (where left and
+    right walks stop), ``bits`` ((D + 63) // 64, block) uint64, ``start`` (block,) int32,
+    ``pre`` (2, D + 1, block) float64 (prefix sums), ``ints`` (5, D) int32 (a pixel's hills
+    ``lo`` / ``hi``, the extraction ``order``, sort scratch, peak bins) and ``key`` (D,)."""
+    return (
+        np.empty((nd + 2, block), like.dtype),
+        np.empty((2, nd, block), np.int32),
+        np.empty(((nd + 63) // 64, block), np.uint64),
+        np.empty(block, np.int32),
+        np.empty((2, nd + 1, block), np.float64),
+        np.empty((5, nd), np.int32),
+        np.empty(nd, like.dtype),
+    )
+
+
+@njit(inline="always")
+def _block_modes(x, b, h, w0, cols, nj, eps, sigma, k, scratch, res, kept, table):  # pragma: no cover - compiled
+    """Steps 1-4 for ``nj <= block`` pixels of row ``(b, h)``: columns ``w0 .. w0 + nj - 1`` when
     ``cols[0] < 0``, else columns ``cols[:nj]``. The first
     ``kept[j] = min(n, k)`` modes of pixel j (n its peaks) go to ``res[:kept[j], :, j]`` in the
-    volume's dtype; the slots after them are not written.
-
-    Scratch (per thread): ``buf`` (D + 2, block), ``lmap`` / ``rmap`` (D, block) int32,
-    ``bits`` ((D + 63) // 64, block) uint64, ``start`` (block,) int32, ``lo`` / ``hi`` / ``order``
-    (D,) int32, ``key`` (D,) of the volume's dtype; ``res`` (>= k, 3, block), ``kept`` (block,).
+    volume's dtype; the slots after them are not written. ``scratch``: from
+    :func:`_modes_scratch`; ``res`` (>= k, 3, block), ``kept`` (block,).
     """
+    buf, maps, bits, start, pre, ints, key = scratch
+    lmap = maps[0]
+    rmap = maps[1]
+    lo = ints[0]
+    hi = ints[1]
+    order = ints[2]
+    spare = ints[3]
+    pk = ints[4]
     nd = x.shape[1]
     nq = (nd + 63) // 64  # 64-bit words of peak flags per pixel
     magic = np.uint64(_DE_BRUIJN)
@@ -120,7 +190,21 @@ def _block_modes(
         for j in range(nj):
             r = rmap[m + 1, j]
             rmap[m, j] = r if buf[m + 1, j] - buf[m + 2, j] > sigma else m
-    # 3. Per pixel: its peaks in bin order (set bits, lowest first), shared valleys,
+    # 3. Float64 prefix sums S0[i] = sum_{d < i} p_d, S1[i] = sum_{d < i} d * p_d, vectorized
+    #    over the block, added in the order of the torch code's (`modes._prefix_sums`).
+    for j in range(nj):
+        v = np.float64(buf[1, j])
+        pre[0, 0, j] = 0.0
+        pre[1, 0, j] = 0.0
+        pre[0, 1, j] = v
+        pre[1, 1, j] = v * 0.0
+    for m in range(1, nd):
+        dm = np.float64(m)
+        for j in range(nj):
+            v = np.float64(buf[m + 1, j])
+            pre[0, m + 1, j] = pre[0, m, j] + v
+            pre[1, m + 1, j] = pre[1, m, j] + v * dm
+    # 4. Per pixel: its peaks in bin order (set bits, lowest first), shared valleys,
     #    extraction order, interval sums.
     for j in range(nj):
         n = 0
@@ -132,6 +216,7 @@ def _block_modes(
                 lo[n] = lmap[m, j]
                 hi[n] = rmap[m, j]
                 key[n] = buf[m + 1, j]
+                pk[n] = m
                 n += 1
                 word ^= t
         # A valley shared by neighbouring hills belongs to the peak extracted first.
@@ -142,7 +227,8 @@ def _block_modes(
                 else:
                     hi[i - 1] -= 1
         # Value descending, ties to the smaller bin: ranks by counting (branch-free) for
-        # few peaks, a stable insertion sort of the first min(n, k) places for many.
+        # few peaks; for many, a stable insertion sort of the first min(n, k) places when
+        # that is short, else a merge sort (the order is unique, so the three agree).
         nk = min(n, k)
         if n <= 32:
             for i in range(n):
@@ -153,7 +239,7 @@ def _block_modes(
                     r += (kj > ki) | ((kj == ki) & (i2 < i))
                 if r < nk:
                     order[r] = i
-        else:
+        elif nk <= 8:
             for i0 in range(n):
                 v = key[i0]
                 i = min(i0, nk)
@@ -163,48 +249,43 @@ def _block_modes(
                     i -= 1
                 if i < nk:
                     order[i] = i0
+        else:
+            _merge_sort_descending(key, n, order, spare)
         kept[j] = nk
-        for s in range(nk):  # direct float64 sums over the interval
+        for s in range(nk):  # the torch code's interval formulas, operation for operation
             i = order[s]
-            s0 = 0.0
-            s1 = 0.0
-            for d in range(lo[i], hi[i] + 1):
-                qv = np.float64(buf[d + 1, j])
-                s0 += qv
-                s1 += qv * d
-            mu = s1 / s0
-            s2 = 0.0
-            for d in range(lo[i], hi[i] + 1):
-                s2 += np.float64(buf[d + 1, j]) * abs(d - mu)
-            res[s, 0, j] = s0
+            a = lo[i]
+            c = hi[i] + 1
+            w = pre[0, c, j] - pre[0, a, j]
+            w1 = pre[1, c, j] - pre[1, a, j]
+            has_mass = w > 0.0  # prefix sums lose mass below ~1e-16 of the pixel's total
+            w = max(w, 0.0)
+            safe = w if has_mass else 1.0
+            mu = w1 / safe if has_mass else np.float64(pk[i])
+            split = min(max(np.int64(np.floor(mu)), a - 1), c - 1) + 1
+            l0 = pre[0, split, j] - pre[0, a, j]
+            l1 = pre[1, split, j] - pre[1, a, j]
+            spread = (mu * l0 - l1) + ((w1 - l1) - mu * (w - l0))
+            res[s, 0, j] = w
             res[s, 1, j] = mu
-            res[s, 2, j] = s2 / s0
+            res[s, 2, j] = max(spread / safe, 0.0)
 
 
 @njit()
 def _modes_kernel(first, step, x, eps, sigma, k, out, block, table):  # pragma: no cover - compiled
     nb, nd, nh, nw = x.shape
-    nq = (nd + 63) // 64
     for row in range(first, nb * nh, step):
         b = row // nh
         h = row - b * nh
-        buf = np.empty((nd + 2, block), x.dtype)
-        lmap = np.empty((nd, block), np.int32)
-        rmap = np.empty((nd, block), np.int32)
-        bits = np.empty((nq, block), np.uint64)
-        start = np.empty(block, np.int32)
-        lo = np.empty(nd, np.int32)
-        hi = np.empty(nd, np.int32)
-        key = np.empty(nd, x.dtype)
-        order = np.empty(nd, np.int32)
+        scratch = _modes_scratch(nd, block, x)
         res = np.empty((k, 3, block), out.dtype)
         kept = np.empty(block, np.int64)
         cols = np.full(1, -1, np.int64)  # contiguous blocks of columns
+        line = np.empty((1, nd, 1, nw), x.dtype)
+        _load_row(x, b, h, line, 0)
         for w0 in range(0, nw, block):
             nj = min(block, nw - w0)
-            _block_modes(
-                x, b, h, w0, cols, nj, eps, sigma, k, buf, lmap, rmap, bits, start, lo, hi, key, order, res, kept, table
-            )
+            _block_modes(line, 0, 0, w0, cols, nj, eps, sigma, k, scratch, res, kept, table)
             for j in range(nj):
                 for s in range(kept[j], k):  # unused slots: the empty slot (0, 0, 1)
                     res[s, 0, j] = 0.0

@@ -45,7 +45,13 @@ from .cluster_numba import (
     _store_pixel,
     _store_row,
 )
-from .modes_numba import _DE_BRUIJN_TABLE, BLOCK, _block_modes
+from .modes_numba import (
+    _DE_BRUIJN_TABLE,
+    BLOCK,
+    _block_modes,
+    _load_row,
+    _modes_scratch,
+)
 from .runtime import as_array, njit, run, scalar, typed_list
 
 __all__ = ["target_numba"]
@@ -66,22 +72,13 @@ def _target_kernel(
     n_members = len(xs)
     nb, nd, nh, nw = xs[0].shape
     k_out = out.shape[1]
-    nq = (nd + 63) // 64
     p = n_members * k + 1  # points of a pixel at most: every kept mode, then the label point
     dt = out.dtype
     for row in range(first, nb * nh, step):
         b = row // nh
         y = row - b * nh
         # Algorithm 1's scratch.
-        buf = np.empty((nd + 2, block), dt)
-        lmap = np.empty((nd, block), np.int32)
-        rmap = np.empty((nd, block), np.int32)
-        bits = np.empty((nq, block), np.uint64)
-        start_run = np.empty(block, np.int32)
-        lo = np.empty(nd, np.int32)
-        hi = np.empty(nd, np.int32)
-        peak = np.empty(nd, dt)
-        rank = np.empty(nd, np.int32)
+        scratch = _modes_scratch(nd, block, xs[0])
         modes = np.empty((n_members, k, 3, block), dt)  # the block's kept modes, per member
         kept = np.empty((n_members, block), np.int64)
         # The clustering's scratch.
@@ -105,6 +102,8 @@ def _target_kernel(
         order = np.empty(p, np.int64)
         res = np.empty((k_out, 3, nw), dt)  # the row's output
         cols = np.empty(block, np.int64)  # the second pass's columns
+        lines = np.empty((n_members, nd, 1, nw), dt)  # the row of every member, once needed
+        loaded = False
         pos = 0  # the next column of the row
         while pos < nw:
             # The next block of pixels: contiguous columns in the first pass, the next busy
@@ -129,11 +128,12 @@ def _target_kernel(
                 lab = label[b, y, w0 + j if cols[0] < 0 else cols[j]]
                 any_label |= _label_ok(lab, num_bins)
             if any_label:  # no label in the block: no target, no modes needed
+                if not loaded:
+                    for m in range(n_members):
+                        _load_row(xs[m], b, y, lines, m)
+                    loaded = True
                 for m in range(n_members):
-                    _block_modes(
-                        xs[m], b, y, w0, cols, nj, eps, sigma, k, buf, lmap, rmap, bits, start_run, lo, hi, peak,
-                        rank, modes[m], kept[m], table,
-                    )
+                    _block_modes(lines, m, 0, w0, cols, nj, eps, sigma, k, scratch, modes[m], kept[m], table)
             for j in range(nj):
                 x = w0 + j if cols[0] < 0 else cols[j]
                 lab = label[b, y, x]
