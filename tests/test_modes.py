@@ -244,9 +244,11 @@ class TestErrors:
         with pytest.raises(TypeError, match=r"prob: expected a floating-point tensor.*got dtype torch\.int64"):
             find_modes(torch.ones(1, 4, 2, 2, dtype=torch.int64))
 
-    def test_nan(self) -> None:
-        p = torch.rand(1, 4, 2, 2)
-        p[0, 1, 0, 0] = float("nan")
+    @pytest.mark.parametrize("bad", [float("nan"), float("inf"), -float("inf")])
+    @pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16, torch.float32, torch.float64])
+    def test_non_finite(self, bad: float, dtype: torch.dtype) -> None:
+        p = torch.rand(1, 4, 2, 2).to(dtype)
+        p[0, 1, 0, 0] = bad
         with pytest.raises(ValueError, match="prob: expected finite values, got 1 NaN/inf"):
             find_modes(p)
 

@@ -76,9 +76,14 @@ def check_volume(name: str, value: Any, *, check_values: bool = True) -> Tensor:
     t = check_rank(name, check_floating(name, value), 4, "(B, D, H, W)")
     if t.shape[1] < 1:
         raise ValueError(f"{name}: expected at least one disparity bin (D >= 1), got shape {shape_of(t)}")
-    if check_values:
-        check_finite(name, t)
-        check_nonnegative_values(name, t)
+    if check_values and t.numel():
+        # One read of the volume and one device sync: ``aminmax`` propagates NaN, +inf shows in
+        # the maximum and -inf or a negative entry in the minimum. Only a volume that fails
+        # is read again, for the detailed message.
+        low, high = torch.aminmax(t)
+        if not bool((low >= 0) & (high < float("inf"))):
+            check_finite(name, t)
+            check_nonnegative_values(name, t)
     return t
 
 
