@@ -98,9 +98,15 @@ def test_every_argument_combination_matches_unfused(m: int, dtype: torch.dtype) 
 
 
 @pytest.mark.parametrize("dtype", DTYPES)
-def test_noisy_volumes_many_modes_and_clusters(dtype: torch.dtype) -> None:
+@pytest.mark.parametrize("spill_per_pixel", [0, 4, 1000])
+def test_noisy_volumes_many_modes_and_clusters(
+    dtype: torch.dtype, spill_per_pixel: int, monkeypatch: pytest.MonkeyPatch
+) -> None:
     # ~20 modes per member and pixel; without noise dropping and with a small radius every
-    # mode is a cluster, more than the first pass's slots (the second pass).
+    # mode is a cluster, more than the first pass's slots: the further slots come from the
+    # rows' spill lists, or from the second pass for rows whose list overflows (every such
+    # row with no spill capacity, some with 4 per pixel, none with a large one).
+    monkeypatch.setattr("midas_loss.kernels.target_numba.SPILL_PER_PIXEL", spill_per_pixel)
     members = [v.to(dtype) for v in members_of(9, 2, 96, 5, 33, noise=1.5)]
     disp = labels_of(2, 5, 33, 96)
     for kw in (dict(), dict(drop_noise=False, radius=0.5), dict(min_pts=3, radius=0.5, drop_noise=False),

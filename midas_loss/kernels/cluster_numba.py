@@ -243,14 +243,17 @@ def _cluster_pixel(
 
 
 @njit(inline="always")
+def _slot(c, label_c, lab, cnt, tw, tmu, tb):  # pragma: no cover - compiled
+    """(w, mu, b) of cluster ``c``: the means of its points, mu the label for the label's cluster."""
+    return tw[c] / cnt[c], lab if c == label_c else tmu[c] / cnt[c], tb[c] / cnt[c]
+
+
+@njit(inline="always")
 def _write_slots(res, x, k_out, nc, label_c, lab, order, cnt, tw, tmu, tb):  # pragma: no cover
     """Pixel ``x``'s ranked cluster means into ``res[:, :, x]``, then empty slots (0, 0, 1)."""
     for j in range(k_out):
         if j < nc:
-            c = order[j]
-            res[j, 0, x] = tw[c] / cnt[c]
-            res[j, 1, x] = lab if c == label_c else tmu[c] / cnt[c]
-            res[j, 2, x] = tb[c] / cnt[c]
+            res[j, 0, x], res[j, 1, x], res[j, 2, x] = _slot(order[j], label_c, lab, cnt, tw, tmu, tb)
         else:
             res[j, 0, x] = EMPTY_W
             res[j, 1, x] = EMPTY_MU

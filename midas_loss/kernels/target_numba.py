@@ -24,8 +24,10 @@ have ``w = 0`` and never join), so the result is the same bit for bit.
 
 When ``max_clusters`` is None the number of output slots K' is the largest cluster count over
 all pixels, known only at the end: as in the clustering kernel, a first pass writes at most
-:data:`~midas_loss.kernels.cluster_numba.FIRST_SLOTS` slots and every pixel's count, and a
-second pass recomputes only the pixels with more clusters (gathered into blocks), writing them.
+:data:`~midas_loss.kernels.cluster_numba.FIRST_SLOTS` slots and every pixel's count. The slots
+past those go to a spill list per row (:data:`SPILL_PER_PIXEL` entries per pixel of the row),
+scattered into the output afterwards; only the pixels of rows whose list would overflow are
+recomputed, in a second pass (gathered into blocks), which finds their modes again.
 Rows of pixels (B * H) run in parallel.
 """
 
@@ -42,6 +44,7 @@ from .cluster_numba import (
     FIRST_SLOTS,
     _label_and_cluster,
     _label_ok,
+    _slot,
     _store_pixel,
     _store_row,
 )
@@ -56,11 +59,16 @@ from .runtime import as_array, njit, run, scalar, typed_list
 
 __all__ = ["target_numba"]
 
+#: Capacity of a row's spill list, in entries per pixel of the row: slots past the first pass's
+#: that the first pass keeps, so that only rows with more need the second pass (which finds
+#: the modes of all members again).
+SPILL_PER_PIXEL = 2
+
 
 @njit()
 def _target_kernel(
     first, step, xs, label, num_bins, eps, sigma, k, radius, min_pts, label_weight, label_scale, drop_noise, redo_above, out,
-    counts, block, table,
+    counts, spill, spill_x, spill_v, spill_n, block, table,
 ):  # pragma: no cover - compiled (numba does not report coverage)
     """Target of every pixel from the members ``xs`` (a typed list of M (B, D, H, W) volumes) and
     the labels ``label`` (B, H, W), ``k`` modes at most per member and pixel.
@@ -68,6 +76,11 @@ def _target_kernel(
     Writes the first ``out.shape[1]`` ranked clusters into ``out``, empty slots (0, 0, 1) after
     them. ``redo_above < 0``: every pixel, and its cluster count goes to ``counts``; otherwise
     only the pixels whose ``counts`` exceed ``redo_above`` (``counts`` is read).
+
+    ``spill`` (first pass only): the slots of a pixel past ``out.shape[1]`` go to its row's
+    spill list instead, ``spill_n[row]`` entries of ``spill_x`` (column, slot) and ``spill_v``
+    (w, mu, b); a row whose list would outgrow its capacity gets ``spill_n[row] = -1`` (its
+    pixels need the second pass).
     """
     n_members = len(xs)
     nb, nd, nh, nw = xs[0].shape
@@ -104,6 +117,7 @@ def _target_kernel(
         cols = np.empty(block, np.int64)  # the second pass's columns
         lines = np.empty((n_members, nd, 1, nw), dt)  # the row of every member, once needed
         loaded = False
+        n_spill = 0  # entries in the row's spill list; -1: it overflowed
         pos = 0  # the next column of the row
         while pos < nw:
             # The next block of pixels: contiguous columns in the first pass, the next busy
@@ -155,7 +169,20 @@ def _target_kernel(
                         bucket, start, s, sp, kind, cid, right, has_left, seed, cnt, tw, tmu, tb, key, order,
                     )
                 _store_pixel(out, res, counts, b, y, x, k_out, nc, label_c, lab, order, cnt, tw, tmu, tb, redo_above)
+                if spill and nc > k_out and n_spill >= 0:
+                    if n_spill + nc - k_out > spill_x.shape[1]:
+                        n_spill = -1
+                    else:
+                        for jj in range(k_out, nc):
+                            spill_x[row, n_spill, 0] = x
+                            spill_x[row, n_spill, 1] = jj
+                            spill_v[row, n_spill, 0], spill_v[row, n_spill, 1], spill_v[row, n_spill, 2] = _slot(
+                                order[jj], label_c, lab, cnt, tw, tmu, tb
+                            )
+                            n_spill += 1
         _store_row(out, res, b, y, k_out, redo_above)
+        if spill:
+            spill_n[row] = n_spill
 
 
 def target_numba(
@@ -198,17 +225,33 @@ def target_numba(
         scalar(d, dt), scalar(eps, dt), scalar(sigma, dt), int(k), scalar(min(float(radius), float(torch.finfo(dt).max)), dt),
         int(min_pts), scalar(label_weight, dt), scalar(label_scale, dt), bool(drop_noise),
     )
+    spill = max_clusters is None
+    cap = SPILL_PER_PIXEL * w if spill else 0
+    spill_x = np.empty((b_ * h, cap, 2), dtype=np.int32)
+    spill_v = np.empty((b_ * h, cap, 3), dtype=out.numpy().dtype)
+    spill_n = np.zeros(b_ * h, dtype=np.int64)
     if counts.size:
-        run(_target_kernel, b_ * h, xs, label, *args, -1, as_array(out), counts, BLOCK, _DE_BRUIJN_TABLE)
+        run(_target_kernel, b_ * h, xs, label, *args, -1, as_array(out), counts, spill, spill_x, spill_v, spill_n, BLOCK,
+            _DE_BRUIJN_TABLE)
     if max_clusters is not None:
         return out
     k_out = int(counts.max()) if counts.size else 0
     if k_out <= slots:
         return out if k_out == slots else out[:, :k_out].clone()
-    # Some pixels have more clusters than the first pass kept: compute them again.
+    # Some pixels have more clusters than the first pass kept: their further slots from the
+    # spill lists, and a second pass for the rows whose list overflowed.
     full = torch.empty(b_, k_out, 3, h, w, dtype=dt)
     full[:, :slots] = out
     del out
     fill_empty(full[:, slots:], dim=2)
-    run(_target_kernel, b_ * h, xs, label, *args, slots, as_array(full), counts, BLOCK, _DE_BRUIJN_TABLE)
+    n = torch.from_numpy(spill_n)
+    listed = torch.arange(cap).view(1, cap) < n.view(-1, 1)  # (B * H, cap)
+    rows = torch.arange(b_ * h).view(-1, 1).expand(-1, cap)[listed]
+    where = torch.from_numpy(spill_x)[listed].long()
+    full[rows // h, where[:, 1], :, rows % h, where[:, 0]] = torch.from_numpy(spill_v)[listed]
+    overflowed = n < 0
+    if bool(overflowed.any()):
+        counts.reshape(b_ * h, w)[~overflowed.numpy()] = 0  # only the overflowed rows again
+        run(_target_kernel, b_ * h, xs, label, *args, slots, as_array(full), counts, False, spill_x, spill_v, spill_n,
+            BLOCK, _DE_BRUIJN_TABLE)
     return full
