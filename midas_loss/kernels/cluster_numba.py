@@ -9,7 +9,7 @@ Per pixel the valid points are gathered into scratch and sorted by mu (counting 
 buckets, then insertion sort within them); linear passes find the core points, clusters,
 border points and sums. Rows (B * H) run in parallel, each with its own scratch, copying the
 points of 32 pixels at a time into a contiguous block and writing whole output rows. The
-per-pixel steps (:func:`_label_and_cluster`, :func:`_store_pixel`, :func:`_store_row`) are
+per-pixel steps (:func:`_label_and_cluster`, and the slot writers of :mod:`.slots_numba`) are
 shared with the fused kernel (:mod:`.target_numba`).
 
 Without ``max_clusters``, K' (the largest cluster count of any pixel) is known only after
@@ -24,13 +24,11 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ..core.slots import EMPTY_SLOT, fill_empty
+from ..core.slots import fill_empty
 from .runtime import as_array, njit, run, scalar
+from .slots_numba import _store_pixel, _store_row
 
-__all__ = ["EMPTY_B", "EMPTY_MU", "EMPTY_W", "FIRST_SLOTS", "GATHER_BLOCK", "cluster_numba"]
-
-#: (w, mu, b) of an empty slot, as module-level constants the compiled kernel can read.
-EMPTY_W, EMPTY_MU, EMPTY_B = EMPTY_SLOT
+__all__ = ["FIRST_SLOTS", "GATHER_BLOCK", "cluster_numba"]
 
 #: Slots of the first pass without ``max_clusters``; pixels copied together into scratch.
 FIRST_SLOTS, GATHER_BLOCK = 16, 32
@@ -243,24 +241,6 @@ def _cluster_pixel(
 
 
 @njit(inline="always")
-def _slot(c, label_c, lab, cnt, tw, tmu, tb):  # pragma: no cover - compiled
-    """(w, mu, b) of cluster ``c``: the means of its points, mu the label for the label's cluster."""
-    return tw[c] / cnt[c], lab if c == label_c else tmu[c] / cnt[c], tb[c] / cnt[c]
-
-
-@njit(inline="always")
-def _write_slots(res, x, k_out, nc, label_c, lab, order, cnt, tw, tmu, tb):  # pragma: no cover
-    """Pixel ``x``'s ranked cluster means into ``res[:, :, x]``, then empty slots (0, 0, 1)."""
-    for j in range(k_out):
-        if j < nc:
-            res[j, 0, x], res[j, 1, x], res[j, 2, x] = _slot(order[j], label_c, lab, cnt, tw, tmu, tb)
-        else:
-            res[j, 0, x] = EMPTY_W
-            res[j, 1, x] = EMPTY_MU
-            res[j, 2, x] = EMPTY_B
-
-
-@njit(inline="always")
 def _label_ok(lab, num_bins):  # pragma: no cover - compiled
     """:func:`midas_loss.core.masks.valid_disparity` with ``allow_zero=True``, for one label."""
     return np.isfinite(lab) and lab >= 0 and lab < num_bins
@@ -279,30 +259,6 @@ def _label_and_cluster(
         gw, gmu, gb, n + 1, num_bins, radius, min_pts, drop_noise, bucket, start, s, sp,
         kind, cid, right, has_left, seed, cnt, tw, tmu, tb, key, order,
     )
-
-
-@njit(inline="always")
-def _store_pixel(
-    out, res, counts, b, y, x, k_out, nc, label_c, lab, order, cnt, tw, tmu, tb, redo_above
-):  # pragma: no cover - compiled
-    """Pixel ``x``'s slots into the row buffer ``res`` (first pass, with its count) or ``out``."""
-    if redo_above < 0:
-        counts[b, y, x] = nc
-    _write_slots(res, x, k_out, nc, label_c, lab, order, cnt, tw, tmu, tb)
-    if redo_above >= 0:
-        for j in range(k_out):
-            for ch in range(3):
-                out[b, j, ch, y, x] = res[j, ch, x]
-
-
-@njit(inline="always")
-def _store_row(out, res, b, y, k_out, redo_above):  # pragma: no cover - compiled
-    """Row ``y``'s buffer into ``out`` on the first pass, element by element (see :func:`njit`)."""
-    if redo_above < 0:
-        for j in range(k_out):
-            for ch in range(3):
-                for x in range(res.shape[2]):
-                    out[b, j, ch, y, x] = res[j, ch, x]
 
 
 @njit()

@@ -29,13 +29,10 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ..core.slots import EMPTY_SLOT
 from .runtime import as_array, njit, run, typed_list
+from .slots_numba import EMPTY_B, EMPTY_MU, EMPTY_W
 
 __all__ = ["official_target_numba"]
-
-#: (w, mu, b) of an empty slot, as module-level constants the compiled kernel can read.
-_EMPTY_W, _EMPTY_MU, _EMPTY_B = EMPTY_SLOT
 
 
 @njit()
@@ -299,9 +296,9 @@ def _official_kernel(first, step, xs, disp, c, bins, split_rounds, cluster_round
                         out[bi, k, ch, h, j] = res[k, ch]
             else:
                 for k in range(cluster_rounds):
-                    out[bi, k, 0, h, j] = _EMPTY_W
-                    out[bi, k, 1, h, j] = _EMPTY_MU
-                    out[bi, k, 2, h, j] = _EMPTY_B
+                    out[bi, k, 0, h, j] = EMPTY_W
+                    out[bi, k, 1, h, j] = EMPTY_MU
+                    out[bi, k, 2, h, j] = EMPTY_B
 
 
 def official_target_numba(

@@ -15,7 +15,7 @@ per-thread scratch only:
 2. per pixel, the modes with ``w > 0`` and a finite mu, member after member in extraction order,
    then the label point, are clustered and ranked by
    :func:`~midas_loss.kernels.cluster_numba._label_and_cluster` and written by
-   :func:`~midas_loss.kernels.cluster_numba._store_pixel` (the code of the clustering kernel:
+   :func:`~midas_loss.kernels.slots_numba._store_pixel` (the code of the clustering kernel:
    the same sort, DBSCAN rules, sums, ranking and label cluster centred on the label).
 
 The points reach the clustering in the same order and with the same values as when the two
@@ -44,9 +44,6 @@ from .cluster_numba import (
     FIRST_SLOTS,
     _label_and_cluster,
     _label_ok,
-    _slot,
-    _store_pixel,
-    _store_row,
 )
 from .modes_numba import (
     _DE_BRUIJN_TABLE,
@@ -56,6 +53,7 @@ from .modes_numba import (
     _modes_scratch,
 )
 from .runtime import as_array, njit, run, scalar, typed_list
+from .slots_numba import _slot, _store_pixel, _store_row
 
 __all__ = ["target_numba"]
 

@@ -1,0 +1,59 @@
+"""Writing a pixel's ranked clusters into output slots, for the compiled kernels (internal API).
+
+Shared by the clustering kernel (:mod:`.cluster_numba`), the fused paper-preset kernel
+(:mod:`.target_numba`) and the official-preset kernel (:mod:`.official_numba`): a slot is
+(w, mu, b) of one cluster, the means of its points with mu the label for the label's cluster,
+and the slots after a pixel's clusters are empty, :data:`~midas_loss.core.slots.EMPTY_SLOT`.
+"""
+
+from __future__ import annotations
+
+from ..core.slots import EMPTY_SLOT
+from .runtime import njit
+
+__all__ = ["EMPTY_B", "EMPTY_MU", "EMPTY_W"]
+
+#: (w, mu, b) of an empty slot, as module-level constants the compiled kernels can read.
+EMPTY_W, EMPTY_MU, EMPTY_B = EMPTY_SLOT
+
+
+@njit(inline="always")
+def _slot(c, label_c, lab, cnt, tw, tmu, tb):  # pragma: no cover - compiled
+    """(w, mu, b) of cluster ``c``: the means of its points, mu the label for the label's cluster."""
+    return tw[c] / cnt[c], lab if c == label_c else tmu[c] / cnt[c], tb[c] / cnt[c]
+
+
+@njit(inline="always")
+def _write_slots(res, x, k_out, nc, label_c, lab, order, cnt, tw, tmu, tb):  # pragma: no cover
+    """Pixel ``x``'s ranked cluster means into ``res[:, :, x]``, then empty slots (0, 0, 1)."""
+    for j in range(k_out):
+        if j < nc:
+            res[j, 0, x], res[j, 1, x], res[j, 2, x] = _slot(order[j], label_c, lab, cnt, tw, tmu, tb)
+        else:
+            res[j, 0, x] = EMPTY_W
+            res[j, 1, x] = EMPTY_MU
+            res[j, 2, x] = EMPTY_B
+
+
+@njit(inline="always")
+def _store_pixel(
+    out, res, counts, b, y, x, k_out, nc, label_c, lab, order, cnt, tw, tmu, tb, redo_above
+):  # pragma: no cover - compiled
+    """Pixel ``x``'s slots into the row buffer ``res`` (first pass, with its count) or ``out``."""
+    if redo_above < 0:
+        counts[b, y, x] = nc
+    _write_slots(res, x, k_out, nc, label_c, lab, order, cnt, tw, tmu, tb)
+    if redo_above >= 0:
+        for j in range(k_out):
+            for ch in range(3):
+                out[b, j, ch, y, x] = res[j, ch, x]
+
+
+@njit(inline="always")
+def _store_row(out, res, b, y, k_out, redo_above):  # pragma: no cover - compiled
+    """Row ``y``'s buffer into ``out`` on the first pass, element by element (see :func:`njit`)."""
+    if redo_above < 0:
+        for j in range(k_out):
+            for ch in range(3):
+                for x in range(res.shape[2]):
+                    out[b, j, ch, y, x] = res[j, ch, x]
