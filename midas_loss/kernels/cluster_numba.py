@@ -274,31 +274,32 @@ def _cluster_kernel(
     n_batch, n_pts, _, height, width = pts.shape
     k_out = out.shape[1]
     p = n_pts + 1
+    # Scratch, allocated once per thread (see :func:`~.runtime.run`).
+    gw = np.empty(p, dtype=pts.dtype)  # the pixel's valid points in point order
+    gmu = np.empty(p, dtype=pts.dtype)
+    gb = np.empty(p, dtype=pts.dtype)
+    bucket = np.empty(p, dtype=np.int32)
+    start = np.empty(2 * p + 1, dtype=np.int32)
+    s = np.empty(p, dtype=pts.dtype)  # sorted mu
+    sp = np.empty(p, dtype=np.int32)  # position in the gathered points of each sorted point
+    kind = np.empty(p, dtype=np.int8)
+    cid = np.empty(p, dtype=np.int64)
+    right = np.empty(p, dtype=np.int64)
+    has_left = np.empty(p, dtype=np.bool_)
+    seed = np.empty(p, dtype=np.int64)
+    cnt = np.empty(p, dtype=pts.dtype)  # per cluster: size and sums of w, mu, b
+    tw = np.empty(p, dtype=pts.dtype)
+    tmu = np.empty(p, dtype=pts.dtype)
+    tb = np.empty(p, dtype=pts.dtype)
+    key = np.empty(p, dtype=np.float32)
+    order = np.empty(p, dtype=np.int64)
+    res = np.empty((k_out, 3, width), dtype=pts.dtype)  # the row's output
+    # The points of GATHER_BLOCK pixels at a time, contiguous: the modes' stride along N
+    # and the channels is H * W, which maps one pixel's points onto one cache set.
+    blk = np.empty((n_pts, 3, GATHER_BLOCK), dtype=pts.dtype)
     for row in range(first, n_batch * height, step):
         b = row // height
         y = row - b * height
-        gw = np.empty(p, dtype=pts.dtype)  # the pixel's valid points in point order
-        gmu = np.empty(p, dtype=pts.dtype)
-        gb = np.empty(p, dtype=pts.dtype)
-        bucket = np.empty(p, dtype=np.int32)
-        start = np.empty(2 * p + 1, dtype=np.int32)
-        s = np.empty(p, dtype=pts.dtype)  # sorted mu
-        sp = np.empty(p, dtype=np.int32)  # position in the gathered points of each sorted point
-        kind = np.empty(p, dtype=np.int8)
-        cid = np.empty(p, dtype=np.int64)
-        right = np.empty(p, dtype=np.int64)
-        has_left = np.empty(p, dtype=np.bool_)
-        seed = np.empty(p, dtype=np.int64)
-        cnt = np.empty(p, dtype=pts.dtype)  # per cluster: size and sums of w, mu, b
-        tw = np.empty(p, dtype=pts.dtype)
-        tmu = np.empty(p, dtype=pts.dtype)
-        tb = np.empty(p, dtype=pts.dtype)
-        key = np.empty(p, dtype=np.float32)
-        order = np.empty(p, dtype=np.int64)
-        res = np.empty((k_out, 3, width), dtype=pts.dtype)  # the row's output
-        # The points of GATHER_BLOCK pixels at a time, contiguous: the modes' stride along N
-        # and the channels is H * W, which maps one pixel's points onto one cache set.
-        blk = np.empty((n_pts, 3, GATHER_BLOCK), dtype=pts.dtype)
         for x in range(width):
             j0 = x % GATHER_BLOCK
             if j0 == 0:

@@ -274,14 +274,15 @@ def _block_modes(x, b, h, w0, cols, nj, eps, sigma, k, scratch, res, kept, table
 @njit()
 def _modes_kernel(first, step, x, eps, sigma, k, out, block, table):  # pragma: no cover - compiled
     nb, nd, nh, nw = x.shape
+    # Scratch, allocated once per thread (see :func:`~.runtime.run`).
+    scratch = _modes_scratch(nd, block, x)
+    res = np.empty((k, 3, block), out.dtype)
+    kept = np.empty(block, np.int64)
+    cols = np.full(1, -1, np.int64)  # contiguous blocks of columns
+    line = np.empty((1, nd, 1, nw), x.dtype)
     for row in range(first, nb * nh, step):
         b = row // nh
         h = row - b * nh
-        scratch = _modes_scratch(nd, block, x)
-        res = np.empty((k, 3, block), out.dtype)
-        kept = np.empty(block, np.int64)
-        cols = np.full(1, -1, np.int64)  # contiguous blocks of columns
-        line = np.empty((1, nd, 1, nw), x.dtype)
         _load_row(x, b, h, line, 0)
         for w0 in range(0, nw, block):
             nj = min(block, nw - w0)

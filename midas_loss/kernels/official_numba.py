@@ -252,31 +252,32 @@ def _official_kernel(first, step, xs, disp, c, bins, split_rounds, cluster_round
     nb, nd, nh, nw = x.shape
     num = nm * split_rounds
     npts = num + 1
+    # Scratch, allocated once per thread (see :func:`~.runtime.run`).
+    buf = np.empty((nw, nd), x.dtype)
+    s0 = np.empty(nd, x.dtype)
+    s2 = np.empty(nd, x.dtype)
+    ckint = np.empty(nd, x.dtype)
+    cst = np.empty(nd, np.int64)
+    ckey = np.empty(nd, x.dtype)
+    cflag = np.empty(nd, np.uint8)
+    pw = np.empty((nw, num), x.dtype)
+    pmu = np.empty((nw, num), x.dtype)
+    pb = np.empty((nw, num), x.dtype)
+    sw = np.empty(npts, x.dtype)
+    smu = np.empty(npts, x.dtype)
+    sb = np.empty(npts, x.dtype)
+    sm = np.empty(npts, x.dtype)
+    sidx = np.empty(npts, np.int64)
+    alive = np.empty(npts, np.bool_)
+    linkr = np.empty(npts, np.bool_)
+    linkl = np.empty(npts, np.bool_)
+    tw = np.empty(npts, x.dtype)
+    tmu = np.empty(npts, x.dtype)
+    tb = np.empty(npts, x.dtype)
+    res = np.empty((cluster_rounds, 3), x.dtype)
     for row in range(first, nb * nh, step):
         bi = row // nh
         h = row - bi * nh
-        buf = np.empty((nw, nd), x.dtype)
-        s0 = np.empty(nd, x.dtype)
-        s2 = np.empty(nd, x.dtype)
-        ckint = np.empty(nd, x.dtype)
-        cst = np.empty(nd, np.int64)
-        ckey = np.empty(nd, x.dtype)
-        cflag = np.empty(nd, np.uint8)
-        pw = np.empty((nw, num), x.dtype)
-        pmu = np.empty((nw, num), x.dtype)
-        pb = np.empty((nw, num), x.dtype)
-        sw = np.empty(npts, x.dtype)
-        smu = np.empty(npts, x.dtype)
-        sb = np.empty(npts, x.dtype)
-        sm = np.empty(npts, x.dtype)
-        sidx = np.empty(npts, np.int64)
-        alive = np.empty(npts, np.bool_)
-        linkr = np.empty(npts, np.bool_)
-        linkl = np.empty(npts, np.bool_)
-        tw = np.empty(npts, x.dtype)
-        tmu = np.empty(npts, x.dtype)
-        tb = np.empty(npts, x.dtype)
-        res = np.empty((cluster_rounds, 3), x.dtype)
         for m in range(nm):
             xm = xs[m][bi]
             for d in range(nd):

@@ -116,7 +116,12 @@ def run(kernel: Callable[..., Any], rows: int, *args: Any) -> None:
     """Call the row kernel ``kernel(first, step, *args)`` over ``rows`` rows on
     ``T = min(torch.get_num_threads(), rows)`` threads: thread ``t`` handles rows ``t, t + T,
     ...`` (interleaved, so that costly regions of an image are shared out). The calling thread
-    is one of them; the first exception raised in any thread is raised here."""
+    is one of them; the first exception raised in any thread is raised here.
+
+    A row kernel allocates its scratch once, before its loop over rows: buffers of hundreds
+    of KiB allocated per row come from fresh pages each time wherever the allocator hands them
+    back to the system (glibc does above its mmap threshold).
+    """
     threads = max(1, min(torch.get_num_threads(), rows))
     if threads == 1:
         kernel(0, 1, *args)

@@ -85,35 +85,35 @@ def _target_kernel(
     k_out = out.shape[1]
     p = n_members * k + 1  # points of a pixel at most: every kept mode, then the label point
     dt = out.dtype
+    # Scratch, allocated once per thread (see :func:`~.runtime.run`). Algorithm 1's:
+    scratch = _modes_scratch(nd, block, xs[0])
+    modes = np.empty((n_members, k, 3, block), dt)  # the block's kept modes, per member
+    kept = np.empty((n_members, block), np.int64)
+    # The clustering's scratch.
+    gw = np.empty(p, dt)
+    gmu = np.empty(p, dt)
+    gb = np.empty(p, dt)
+    bucket = np.empty(p, np.int32)
+    start = np.empty(2 * p + 1, np.int32)
+    s = np.empty(p, dt)
+    sp = np.empty(p, np.int32)
+    kind = np.empty(p, np.int8)
+    cid = np.empty(p, np.int64)
+    right = np.empty(p, np.int64)
+    has_left = np.empty(p, np.bool_)
+    seed = np.empty(p, np.int64)
+    cnt = np.empty(p, dt)
+    tw = np.empty(p, dt)
+    tmu = np.empty(p, dt)
+    tb = np.empty(p, dt)
+    key = np.empty(p, np.float32)
+    order = np.empty(p, np.int64)
+    res = np.empty((k_out, 3, nw), dt)  # the row's output
+    cols = np.empty(block, np.int64)  # the second pass's columns
+    lines = np.empty((n_members, nd, 1, nw), dt)  # the row of every member, once needed
     for row in range(first, nb * nh, step):
         b = row // nh
         y = row - b * nh
-        # Algorithm 1's scratch.
-        scratch = _modes_scratch(nd, block, xs[0])
-        modes = np.empty((n_members, k, 3, block), dt)  # the block's kept modes, per member
-        kept = np.empty((n_members, block), np.int64)
-        # The clustering's scratch.
-        gw = np.empty(p, dt)
-        gmu = np.empty(p, dt)
-        gb = np.empty(p, dt)
-        bucket = np.empty(p, np.int32)
-        start = np.empty(2 * p + 1, np.int32)
-        s = np.empty(p, dt)
-        sp = np.empty(p, np.int32)
-        kind = np.empty(p, np.int8)
-        cid = np.empty(p, np.int64)
-        right = np.empty(p, np.int64)
-        has_left = np.empty(p, np.bool_)
-        seed = np.empty(p, np.int64)
-        cnt = np.empty(p, dt)
-        tw = np.empty(p, dt)
-        tmu = np.empty(p, dt)
-        tb = np.empty(p, dt)
-        key = np.empty(p, np.float32)
-        order = np.empty(p, np.int64)
-        res = np.empty((k_out, 3, nw), dt)  # the row's output
-        cols = np.empty(block, np.int64)  # the second pass's columns
-        lines = np.empty((n_members, nd, 1, nw), dt)  # the row of every member, once needed
         loaded = False
         n_spill = 0  # entries in the row's spill list; -1: it overflowed
         pos = 0  # the next column of the row
