@@ -229,9 +229,8 @@ def find_modes(
         backend: ``"auto"``: the compiled numba kernel for float32/float64 CPU volumes when
             numba is installed (``pip install "midas-loss[fast]"``), else the vectorized torch
             code. ``"torch"`` or ``"numba"`` force one (``"numba"`` raises where it cannot
-            run). Both give the same modes; ``w``, ``mu``, ``b`` agree to float64 rounding
-            (the kernel sums each interval directly, the torch code takes prefix-sum
-            differences).
+            run). Both give the same modes; on CPU the same bits (the kernel adds the same
+            float64 prefix sums in the same order and evaluates the same formulas).
 
     Returns:
         Mode parameters, channels (w, mu, b) in extraction order; unused slots are (0, 0, 1).

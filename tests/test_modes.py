@@ -118,8 +118,9 @@ def test_chunking_does_not_change_results(monkeypatch: pytest.MonkeyPatch) -> No
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
-def test_count_modes_matches_loop(backend: str) -> None:
-    vol = random_volume(1, 48, 3, 4)
+@pytest.mark.parametrize("bins", [1, 2, 3, 48])  # the first and last bin have one neighbour
+def test_count_modes_matches_loop(backend: str, bins: int) -> None:
+    vol = random_volume(1, bins, 3, 4)
     counts = count_modes(torch.from_numpy(vol), backend=backend)
     for y in range(3):
         for x in range(4):
