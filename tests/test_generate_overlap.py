@@ -17,6 +17,9 @@ from midas_loss.offline.ensemble import load_ensemble
 from midas_loss.offline.generate import generate_targets
 from midas_loss.offline.pipeline import (
     START_COST,
+    TargetPool,
+    WorkerStartError,
+    _warm_up,
     choose_target_device,
     overlap_seconds,
     worker_threads,
@@ -226,6 +229,40 @@ def test_interrupt_leaves_no_worker_processes(tiny, tmp_path: Path) -> None:
     assert not children()
     for f in cache_files(tmp_path / "c"):  # whatever was written is complete
         assert f.suffix == ".npz" and f.stat().st_size > 0
+
+
+def test_workers_that_cannot_start_stop_the_run(
+    tiny, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # The workers start in a background thread; what stops them is raised where the run
+    # first needs them, and it ends the run instead of failing the image.
+    def no_processes(self: TargetPool, slot: int | None) -> None:
+        raise OSError("no more processes")
+
+    root, lst, spec = tiny
+    monkeypatch.setattr(TargetPool, "_start", no_processes)
+    with pytest.raises(WorkerStartError, match="could not start: OSError: no more processes"):
+        generate_targets(
+            lst, tmp_path / "c", spec, root=root, target_device="cpu", target_workers=1, **QUIET
+        )
+    assert not cache_files(tmp_path / "c") and not children()
+
+
+def test_warm_up_runs_the_target_once_and_leaves_errors_to_the_images() -> None:
+    seen: list[tuple[list[tuple[int, ...]], tuple[int, ...]]] = []
+
+    class Recording(nn.Module):
+        def forward(self, vols: list[Tensor], disp: Tensor) -> Tensor:
+            seen.append(([tuple(v.shape) for v in vols], tuple(disp.shape)))
+            return torch.zeros(1, 1, 3, 1, 2)
+
+    class Refusing(nn.Module):
+        def forward(self, vols: list[Tensor], disp: Tensor) -> Tensor:
+            raise ValueError("needs three members")
+
+    _warm_up(Recording())
+    assert seen == [([(1, 4, 1, 2)], (1, 1, 2))]
+    _warm_up(Refusing())  # no error here: the first real image reports it, with its name
 
 
 def test_bad_overlap_arguments(tiny, tmp_path: Path) -> None:

@@ -25,6 +25,7 @@ from .pipeline import (
     Result,
     TargetPool,
     Task,
+    WorkerStartError,
     choose_target_device,
     cores_available,
     default_workers,
@@ -190,6 +191,8 @@ class TargetLoop:
                 self.building.append((t3, time.monotonic()))
                 fut = self._writer.submit(self._write, path, stored, num_bins, source)
                 self.writes.append((fut, path, stats))
+        except WorkerStartError:
+            raise
         except Exception as e:
             self._failed(path, f"{type(e).__name__}: {e}")
         self.drain(block=False)

@@ -177,6 +177,8 @@ def generate_targets(
     Raises:
         ValueError: Existing files made with other settings (without ``overwrite``), bad
             arguments, or a bad ensemble.
+        RuntimeError: The target worker processes could not be started
+            (``midas_loss.offline.pipeline.WorkerStartError``; its cause is chained).
     """
     from ..target import MidasTarget
 

@@ -25,6 +25,7 @@ import multiprocessing as mp
 import os
 import queue as queue_mod
 import signal
+import threading
 import time
 from collections.abc import Iterator, Sequence
 from typing import Any, NamedTuple
@@ -40,6 +41,7 @@ __all__ = [
     "Result",
     "TargetPool",
     "Task",
+    "WorkerStartError",
     "choose_target_device",
     "cores_available",
     "default_workers",
@@ -54,6 +56,10 @@ START_COST = 10.0
 #: How often (seconds) an idle worker checks that the main process is alive, and the main
 #: process checks that its workers are.
 _POLL = 0.2
+
+
+class WorkerStartError(RuntimeError):
+    """The worker processes could not be started: the run stops (it is no image's failure)."""
 
 
 class Task(NamedTuple):
@@ -180,12 +186,28 @@ def overlap_seconds(
     return total
 
 
+def _warm_up(target: nn.Module) -> None:
+    """Run ``target`` once on a one-pixel-row input, so that its first image does not wait for
+    the compiled kernels to load from numba's disk cache (about 1 s): the worker does this
+    while the main process runs the members on the first image.
+
+    A target this input does not suit (its own rules on the members, say) is left to meet its
+    first real image: that is where an error belongs, reported with the image's name.
+    """
+    vols = [torch.full((1, 4, 1, 2), 0.25)]
+    try:
+        build_target(target, vols, torch.ones(1, 2))
+    except Exception:  # see the docstring: the real image reports it
+        pass
+
+
 def _worker(
     tasks: Any, results: Any, target: nn.Module, ws: WriteSettings, threads: int
 ) -> None:
     """A worker's loop: build and write each task's target, one result per task."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the main process's to handle
     torch.set_num_threads(threads)
+    _warm_up(target)
     parent = mp.parent_process()
     while True:
         try:
@@ -246,16 +268,37 @@ class TargetPool:
         self._queues: list[Any] = []
         self._held: list[list[Task]] = []  # per worker, in its order
         self._done: list[Result] = []
+        # The first start waits for the fork server (about 1 s: it imports torch); a thread
+        # starts the workers while the caller goes on (with the members on the first image).
+        self._start_error: BaseException | None = None
+        self._starter: threading.Thread | None = threading.Thread(
+            target=self._start_all, args=(workers,), daemon=True
+        )
+        self._starter.start()
+
+    def _start_all(self, workers: int) -> None:
         try:
             for _ in range(workers):
                 self._start(None)
-        except BaseException:
-            self.close(abort=True)
-            raise
+        except BaseException as e:  # raised by the next call that needs the workers
+            self._start_error = e
+
+    def _ready(self) -> None:
+        """Wait until the workers are started; :class:`WorkerStartError` (again at every later
+        call) if they could not be."""
+        if self._starter is not None:
+            self._starter.join()
+            self._starter = None
+        if self._start_error is not None:
+            raise WorkerStartError(
+                f"target workers could not start: {type(self._start_error).__name__}: "
+                f"{self._start_error}"
+            ) from self._start_error
 
     @property
     def in_flight(self) -> int:
         """Images handed over and not yet finished."""
+        self._ready()
         return sum(len(h) for h in self._held)
 
     def _start(self, slot: int | None) -> None:
@@ -274,6 +317,7 @@ class TargetPool:
     def submit(self, task: Task) -> None:
         """Hand one image to the least busy worker, first waiting while ``max_in_flight``
         images are out."""
+        self._ready()
         while self.in_flight >= self.max_in_flight:
             self._collect(block=True)
         k = min(range(len(self._held)), key=lambda i: len(self._held[i]))
@@ -283,6 +327,7 @@ class TargetPool:
 
     def results(self, block: bool = False) -> Iterator[Result]:
         """The results that came back (all of them, waiting, when ``block``)."""
+        self._ready()
         self._collect(block=False)
         while block and self.in_flight:
             self._collect(block=True)
@@ -326,6 +371,9 @@ class TargetPool:
 
     def close(self, abort: bool = False) -> None:
         """Stop the workers (``abort``: at once, dropping what is queued) and join them."""
+        if self._starter is not None:  # let their start finish: then each one is stopped
+            self._starter.join()
+            self._starter = None
         for q, p in zip(self._queues, self._procs, strict=True):
             if abort:
                 q.cancel_join_thread()
