@@ -1,12 +1,26 @@
 """One-shot device check: agreement with the CPU and timings of the hot paths on one device.
 
-    python benchmarks/device_table.py --device cuda [--sizes 256x512 540x960]
+    python benchmarks/device_table.py --device cuda [--sizes 256x512 540x960] [--members 9]
+                                      [--max-modes 8] [--loss-batch 4] [--repeat 3]
 
 Meant as the single prepared script of a session that has a GPU for a few minutes (it also runs
-on ``--device cpu``). For each size it checks that ``find_modes``, ``cluster_modes``, the loss
-and ``dme`` on the device agree with the CPU on the same input, then prints the best-of-N time
-of each against one read pass (``prob.sum(1)``) on that device, and the peak device memory
-(CUDA only).
+on ``--device cpu``). Inputs: ``benchmarks/_volumes.py``'s ensemble (``--members`` correlated
+multi-modal float32 volumes (1, 192, H, W) and a label near their main surface). For each size
+it prints one row per operation on the device:
+
+* ``read pass``: ``prob.sum(1)`` of one member, the unit of ``x read``;
+* ``find_modes K=8`` and ``find_modes all`` on one member;
+* ``cluster_modes``: the members' K=8 modes with the label;
+* ``MidasTarget()`` and ``preset="official"`` on all members (on a GPU: the vectorized torch
+  code, the path generation takes with ``--target-device device``);
+* with a device other than the CPU, the same two targets on the CPU (the fused compiled kernels
+  with numba, the path of ``--target-device cpu``), on torch's CPU threads;
+* the loss (``MixtureLaplacianCE``, forward + backward, batch ``--loss-batch``) and ``dme``.
+
+Columns: best-of-``--repeat`` time after a warm-up call, the ratio to the read pass, the extra
+peak device memory of one call above what was allocated before it (CUDA only), and the largest
+absolute difference from the same operation on the CPU (targets: between the rendered
+mixtures, since slot order may differ where two clusters tie).
 """
 
 from __future__ import annotations
@@ -15,13 +29,23 @@ import argparse
 import os
 import sys
 import time
+from collections.abc import Callable
 
 import torch
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from _volumes import ensemble, noisy_volume
+from _volumes import ensemble
 
-from midas_loss import MixtureLaplacianCE, cluster_modes, dme, find_modes
+from midas_loss import (
+    MidasTarget,
+    MixtureLaplacianCE,
+    cluster_modes,
+    dme,
+    find_modes,
+    render_mixture,
+)
+
+D = 192
 
 
 def _sync(device: torch.device) -> None:
@@ -29,16 +53,81 @@ def _sync(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
-def best_ms(fn, device: torch.device, repeat: int) -> float:
+def measure(fn: Callable[[], object], device: torch.device, repeat: int) -> tuple[float, float]:
+    """(best time in ms, extra peak device memory in MB of one call; NaN off CUDA)."""
     fn()
     _sync(device)
+    extra = float("nan")
+    if device.type == "cuda":
+        base = torch.cuda.memory_allocated(device)
+        torch.cuda.reset_peak_memory_stats(device)
+        fn()
+        _sync(device)
+        extra = (torch.cuda.max_memory_allocated(device) - base) / 2**20
     times = []
     for _ in range(repeat):
         t0 = time.perf_counter()
         fn()
         _sync(device)
         times.append(time.perf_counter() - t0)
-    return 1e3 * min(times)
+    return 1e3 * min(times), extra
+
+
+def max_diff(a: torch.Tensor, b: torch.Tensor) -> float:
+    """Largest absolute difference (inf when the shapes differ)."""
+    a, b = a.detach().cpu().double(), b.detach().cpu().double()
+    if a.shape != b.shape:
+        return float("inf")
+    return (a - b).abs().max().item() if a.numel() else 0.0
+
+
+def rendered_diff(params: torch.Tensor, ref: torch.Tensor) -> float:
+    """Largest difference between the two targets' rendered distributions over the D bins."""
+    return max_diff(render_mixture(params.cpu().float(), D), render_mixture(ref.cpu().float(), D))
+
+
+def run_size(size: str, dev: torch.device, args: argparse.Namespace) -> None:
+    """Agreement and timings at one image size; prints its rows."""
+    h, w = map(int, size.split("x"))
+    members, disp = ensemble(args.members, 1, D, h, w)
+    prob = members[0]
+    g_members = [m.to(dev) for m in members]
+    g_prob, g_disp = g_members[0], disp.to(dev)
+    k = args.max_modes
+    rows: list[tuple[str, float, float, str]] = []
+
+    def row(name: str, fn: Callable[[], object], agreement: str) -> None:
+        t, extra = measure(fn, dev, args.repeat)
+        rows.append((name, t, extra, agreement))
+
+    row("read pass", lambda: g_prob.sum(1), "")
+    row(f"find_modes K={k}", lambda: find_modes(g_prob, max_modes=k, check_values=False),
+        f"{max_diff(find_modes(g_prob, max_modes=k), find_modes(prob, max_modes=k)):.1e}")
+    row("find_modes all", lambda: find_modes(g_prob, check_values=False),
+        f"{max_diff(find_modes(g_prob), find_modes(prob)):.1e}")
+    modes = torch.cat([find_modes(m, max_modes=k) for m in g_members], 1)
+    row("cluster_modes", lambda: cluster_modes(modes, g_disp, D),
+        f"{rendered_diff(cluster_modes(modes, g_disp, D), cluster_modes(modes.cpu(), disp, D)):.1e}")
+    for name, target in (("MidasTarget()", MidasTarget()), ("official", MidasTarget(preset="official"))):
+        cpu_params = target(members, disp)
+        row(name, lambda t=target: t(g_members, g_disp), f"{rendered_diff(target(g_members, g_disp), cpu_params):.1e}")
+        if dev.type != "cpu":
+            t_cpu, _ = measure(lambda t=target: t(members, disp), torch.device("cpu"), args.repeat)
+            rows.append((f"{name} on CPU", t_cpu, float("nan"), f"{torch.get_num_threads()} threads"))
+    params = MidasTarget(max_clusters=4)(g_members, g_disp)
+    b = args.loss_batch
+    logits = torch.randn(b, D, h, w, device=dev, requires_grad=True)
+    params_b = params.expand(b, -1, -1, -1, -1).contiguous()
+    disp_b = g_disp.expand(b, -1, -1).contiguous()
+    loss_fn = MixtureLaplacianCE(D, from_logits=True)
+    cpu_loss = loss_fn(logits.detach().cpu(), params_b.cpu(), disp_b.cpu())
+    row(f"loss f+b B={b}", lambda: loss_fn(logits, params_b, disp_b).backward(),
+        f"{max_diff(loss_fn(logits, params_b, disp_b), cpu_loss):.1e}")
+    row("dme", lambda: dme(g_prob, check_values=False), f"{max_diff(dme(g_prob), dme(prob)):.1e}")
+    read = rows[0][1]
+    for name, t, extra, agreement in rows:
+        mem = f"{extra:8.0f}" if extra == extra else f"{'-':>8}"
+        print(f"{size:>9} | {name:<22} | {t:9.1f} | {t / read:7.1f} | {mem} | {agreement}", flush=True)
 
 
 def main() -> None:
@@ -47,51 +136,16 @@ def main() -> None:
     ap.add_argument("--sizes", nargs="+", default=["256x512", "540x960"])
     ap.add_argument("--members", type=int, default=9)
     ap.add_argument("--max-modes", type=int, default=8)
+    ap.add_argument("--loss-batch", type=int, default=4)
     ap.add_argument("--repeat", type=int, default=3)
     args = ap.parse_args()
     dev = torch.device(args.device)
-    print(f"device {dev} ({torch.cuda.get_device_name(dev) if dev.type == 'cuda' else 'cpu'}), "
-          f"D=192, {args.members} members, max_modes={args.max_modes}, best of {args.repeat}")
-    print(f"{'size':>9} | {'read':>8} | {'find_modes':>10} | {'x read':>6} | {'cluster':>9} | "
-          f"{'loss f+b':>9} | {'dme':>8} | {'peak MB':>8} | agreement with CPU")
+    name = torch.cuda.get_device_name(dev) if dev.type == "cuda" else "cpu"
+    print(f"device {dev} ({name}), torch {torch.__version__}, D={D}, {args.members} float32 members, "
+          f"best of {args.repeat}; CPU threads {torch.get_num_threads()}")
+    print(f"{'size':>9} | {'what':<22} | {'ms':>9} | {'x read':>7} | {'extra MB':>8} | largest difference from the CPU")
     for size in args.sizes:
         run_size(size, dev, args)
-
-
-def run_size(size: str, dev: torch.device, args: argparse.Namespace) -> None:
-    """Agreement and timings at one image size; prints one table row."""
-    h, w = map(int, size.split("x"))
-    members, disp = ensemble(args.members, 1, 192, h, w)
-    prob = noisy_volume(1, 192, h, w)
-    cpu_modes = find_modes(prob, max_modes=args.max_modes)
-    g_prob, g_disp = prob.to(dev), disp.to(dev)
-    g_members = [m.to(dev) for m in members]
-    g_modes = find_modes(g_prob, max_modes=args.max_modes)
-    err_modes = (g_modes.cpu() - cpu_modes).abs().max().item()
-    modes_all = torch.cat([find_modes(m, max_modes=args.max_modes) for m in g_members], 1)
-    params = cluster_modes(modes_all, g_disp, 192)
-    cpu_params = cluster_modes(modes_all.cpu(), disp, 192)
-    err_params = (params.cpu() - cpu_params).abs().max().item() if params.shape == cpu_params.shape else float("inf")
-    loss_fn = MixtureLaplacianCE(192, from_logits=True)
-    logits = torch.randn(4, 192, h, w, device=dev, requires_grad=True)
-    params4 = params.expand(4, -1, -1, -1, -1).contiguous()
-    disp4 = g_disp.expand(4, -1, -1).contiguous()
-    err_dme = (dme(g_prob).cpu() - dme(prob)).abs().max().item()
-    if dev.type == "cuda":
-        torch.cuda.reset_peak_memory_stats(dev)
-
-    def loss_step() -> None:
-        loss_fn(logits, params4, disp4).backward()
-
-    t_read = best_ms(lambda: g_prob.sum(1), dev, args.repeat)
-    t_modes = best_ms(lambda: find_modes(g_prob, max_modes=args.max_modes, check_values=False), dev, args.repeat)
-    t_cluster = best_ms(lambda: cluster_modes(modes_all, g_disp, 192), dev, args.repeat)
-    t_loss = best_ms(loss_step, dev, args.repeat)
-    t_dme = best_ms(lambda: dme(g_prob, check_values=False), dev, args.repeat)
-    peak = torch.cuda.max_memory_allocated(dev) / 2**20 if dev.type == "cuda" else float("nan")
-    print(f"{size:>9} | {t_read:6.2f}ms | {t_modes:8.1f}ms | {t_modes / t_read:6.1f} | {t_cluster:7.1f}ms | "
-          f"{t_loss:7.1f}ms | {t_dme:6.1f}ms | {peak:8.0f} | "
-          f"modes {err_modes:.1e}, clusters {err_params:.1e}, dme {err_dme:.1e}")
 
 
 if __name__ == "__main__":
