@@ -24,9 +24,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ..core.slots import fill_empty
 from .runtime import as_array, njit, run, scalar
-from .slots_numba import _store_pixel, _store_row
+from .slots_numba import _store_pixel, _store_row, widen_slots
 
 __all__ = ["FIRST_SLOTS", "GATHER_BLOCK", "cluster_numba"]
 
@@ -368,13 +367,10 @@ def cluster_numba(
     run(_cluster_kernel, b_ * h, pts_a, label_a, *scalars, -1, as_array(out), counts)
     if max_clusters is not None:
         return out
-    k_out = int(counts.max()) if counts.size else 0
-    if k_out <= slots:
-        return out if k_out == slots else out[:, :k_out].clone()
-    # Some pixels have more clusters than the first pass kept: cluster them again.
-    full = torch.empty(b_, k_out, 3, h, w, dtype=dt)
-    full[:, :slots] = out
+    full, more = widen_slots(out, counts)
+    if not more:
+        return full
     del out
-    fill_empty(full[:, slots:], dim=2)
+    # Some pixels have more clusters than the first pass kept: cluster them again.
     run(_cluster_kernel, b_ * h, pts_a, label_a, *scalars, slots, as_array(full), counts)
     return full

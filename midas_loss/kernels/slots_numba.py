@@ -1,5 +1,8 @@
 """Writing a pixel's ranked clusters into output slots, for the compiled kernels (internal API).
 
+:func:`widen_slots` is the one rule for a first pass that wrote a fixed number of slots and
+every pixel's cluster count: the output then has as many slots as the largest count.
+
 Shared by the clustering kernel (:mod:`.cluster_numba`), the fused paper-preset kernel
 (:mod:`.target_numba`) and the official-preset kernel (:mod:`.official_numba`): a slot is
 (w, mu, b) of one cluster, the means of its points with mu the label for the label's cluster,
@@ -8,10 +11,14 @@ and the slots after a pixel's clusters are empty, :data:`~midas_loss.core.slots.
 
 from __future__ import annotations
 
-from ..core.slots import EMPTY_SLOT
+import numpy as np
+import torch
+from torch import Tensor
+
+from ..core.slots import EMPTY_SLOT, fill_empty
 from .runtime import njit
 
-__all__ = ["EMPTY_B", "EMPTY_MU", "EMPTY_W"]
+__all__ = ["EMPTY_B", "EMPTY_MU", "EMPTY_W", "widen_slots"]
 
 #: (w, mu, b) of an empty slot, as module-level constants the compiled kernels can read.
 EMPTY_W, EMPTY_MU, EMPTY_B = EMPTY_SLOT
@@ -57,3 +64,24 @@ def _store_row(out, res, b, y, k_out, redo_above):  # pragma: no cover - compile
             for ch in range(3):
                 for x in range(res.shape[2]):
                     out[b, j, ch, y, x] = res[j, ch, x]
+
+
+def widen_slots(out: Tensor, counts: np.ndarray) -> tuple[Tensor, bool]:
+    """The output of a first pass that wrote ``S = out.shape[1]`` slots and each pixel's cluster
+    count ``counts``, with ``K'`` = the largest count slots; and whether some pixels have more
+    than ``S`` clusters (their slots past ``S`` are empty in the result, still to be written).
+
+    Shape:
+        - out: (B, S, 3, H, W)
+        - counts: (B, H, W)
+        - output: (B, K', 3, H, W)
+    """
+    slots = out.shape[1]
+    k_out = int(counts.max()) if counts.size else 0
+    if k_out <= slots:
+        return (out if k_out == slots else out[:, :k_out].clone()), False
+    b, _, c, h, w = out.shape
+    full = torch.empty(b, k_out, c, h, w, dtype=out.dtype)
+    full[:, :slots] = out
+    fill_empty(full[:, slots:], dim=2)
+    return full, True

@@ -39,7 +39,6 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ..core.slots import fill_empty
 from .cluster_numba import (
     FIRST_SLOTS,
     _label_and_cluster,
@@ -53,7 +52,7 @@ from .modes_numba import (
     _modes_scratch,
 )
 from .runtime import as_array, njit, run, scalar, typed_list
-from .slots_numba import _slot, _store_pixel, _store_row
+from .slots_numba import _slot, _store_pixel, _store_row, widen_slots
 
 __all__ = ["target_numba"]
 
@@ -233,15 +232,12 @@ def target_numba(
             _DE_BRUIJN_TABLE)
     if max_clusters is not None:
         return out
-    k_out = int(counts.max()) if counts.size else 0
-    if k_out <= slots:
-        return out if k_out == slots else out[:, :k_out].clone()
+    full, more = widen_slots(out, counts)
+    if not more:
+        return full
+    del out
     # Some pixels have more clusters than the first pass kept: their further slots from the
     # spill lists, and a second pass for the rows whose list overflowed.
-    full = torch.empty(b_, k_out, 3, h, w, dtype=dt)
-    full[:, :slots] = out
-    del out
-    fill_empty(full[:, slots:], dim=2)
     n = torch.from_numpy(spill_n)
     listed = torch.arange(cap).view(1, cap) < n.view(-1, 1)  # (B * H, cap)
     rows = torch.arange(b_ * h).view(-1, 1).expand(-1, cap)[listed]
