@@ -205,13 +205,30 @@ def _dbscan_clusters(
 
 
 @njit(inline="always")
-def _cluster_pixel(
-    gw, gmu, gb, n, num_bins, radius, min_pts, drop_noise, bucket, start, s, sp,
-    kind, cid, right, has_left, seed, cnt, tw, tmu, tb, key, order,
-):  # pragma: no cover - compiled
+def _cluster_scratch(p, like):  # pragma: no cover - compiled
+    """One thread's scratch for clustering at most ``p`` points of the dtype of the array
+    ``like``. What the kernels use, first: ``gw``, ``gmu``, ``gb`` (a pixel's gathered points),
+    ``order`` (its clusters in output order), ``cnt``, ``tw``, ``tmu``, ``tb`` (their sizes and
+    sums); then the clustering's own: ``bucket``, ``start``, ``s`` (sorted mu), ``sp`` (the
+    gathered position of each sorted point), DBSCAN's ``kind``, ``cid``, ``right``,
+    ``has_left``, ``seed``, and the ranking ``key``."""
+    dt = like.dtype
+    return (
+        np.empty(p, dt), np.empty(p, dt), np.empty(p, dt), np.empty(p, np.int64),
+        np.empty(p, dt), np.empty(p, dt), np.empty(p, dt), np.empty(p, dt),
+        np.empty(p, np.int32), np.empty(2 * p + 1, np.int32), np.empty(p, dt), np.empty(p, np.int32),
+        np.empty(p, np.int8), np.empty(p, np.int64), np.empty(p, np.int64), np.empty(p, np.bool_),
+        np.empty(p, np.int64), np.empty(p, np.float32),
+    )
+
+
+@njit(inline="always")
+def _cluster_pixel(n, num_bins, radius, min_pts, drop_noise, scratch):  # pragma: no cover - compiled
     """Sort, cluster and rank one pixel's ``n`` gathered points (valid member points, the label
-    point last). Returns (number of clusters, the label point's cluster); ``order[:nc]`` holds
-    the clusters in output order, ``cnt``, ``tw``, ``tmu``, ``tb`` their sizes and sums."""
+    point last; ``scratch`` from :func:`_cluster_scratch`). Returns (number of clusters, the
+    label point's cluster); ``order[:nc]`` then holds the clusters in output order, ``cnt``,
+    ``tw``, ``tmu``, ``tb`` their sizes and sums."""
+    gw, gmu, gb, order, cnt, tw, tmu, tb, bucket, start, s, sp, kind, cid, right, has_left, seed, key = scratch
     n_buckets = 2 * n  # buckets of the sort, over [0, num_bins)
     scale = n_buckets / np.float64(num_bins)
     for c in range(n_buckets + 1):
@@ -247,17 +264,14 @@ def _label_ok(lab, num_bins):  # pragma: no cover - compiled
 
 @njit(inline="always")
 def _label_and_cluster(
-    gw, gmu, gb, n, lab, label_weight, label_scale, num_bins, radius, min_pts, drop_noise, bucket,
-    start, s, sp, kind, cid, right, has_left, seed, cnt, tw, tmu, tb, key, order,
+    n, lab, label_weight, label_scale, num_bins, radius, min_pts, drop_noise, scratch
 ):  # pragma: no cover - compiled
     """Append the label point to a pixel's ``n`` member points, then :func:`_cluster_pixel`."""
+    gw, gmu, gb = scratch[:3]
     gw[n] = label_weight  # the label point comes last
     gmu[n] = lab
     gb[n] = label_scale
-    return _cluster_pixel(
-        gw, gmu, gb, n + 1, num_bins, radius, min_pts, drop_noise, bucket, start, s, sp,
-        kind, cid, right, has_left, seed, cnt, tw, tmu, tb, key, order,
-    )
+    return _cluster_pixel(n + 1, num_bins, radius, min_pts, drop_noise, scratch)
 
 
 @njit()
@@ -274,24 +288,8 @@ def _cluster_kernel(
     k_out = out.shape[1]
     p = n_pts + 1
     # Scratch, allocated once per thread (see :func:`~.runtime.run`).
-    gw = np.empty(p, dtype=pts.dtype)  # the pixel's valid points in point order
-    gmu = np.empty(p, dtype=pts.dtype)
-    gb = np.empty(p, dtype=pts.dtype)
-    bucket = np.empty(p, dtype=np.int32)
-    start = np.empty(2 * p + 1, dtype=np.int32)
-    s = np.empty(p, dtype=pts.dtype)  # sorted mu
-    sp = np.empty(p, dtype=np.int32)  # position in the gathered points of each sorted point
-    kind = np.empty(p, dtype=np.int8)
-    cid = np.empty(p, dtype=np.int64)
-    right = np.empty(p, dtype=np.int64)
-    has_left = np.empty(p, dtype=np.bool_)
-    seed = np.empty(p, dtype=np.int64)
-    cnt = np.empty(p, dtype=pts.dtype)  # per cluster: size and sums of w, mu, b
-    tw = np.empty(p, dtype=pts.dtype)
-    tmu = np.empty(p, dtype=pts.dtype)
-    tb = np.empty(p, dtype=pts.dtype)
-    key = np.empty(p, dtype=np.float32)
-    order = np.empty(p, dtype=np.int64)
+    scratch = _cluster_scratch(p, pts)
+    gw, gmu, gb, order, cnt, tw, tmu, tb = scratch[:8]  # what this kernel uses itself
     res = np.empty((k_out, 3, width), dtype=pts.dtype)  # the row's output
     # The points of GATHER_BLOCK pixels at a time, contiguous: the modes' stride along N
     # and the channels is H * W, which maps one pixel's points onto one cache set.
@@ -323,8 +321,7 @@ def _cluster_kernel(
                         gb[n] = blk[k, 2, j0]
                         n += 1
                 nc, label_c = _label_and_cluster(
-                    gw, gmu, gb, n, lab, label_weight, label_scale, num_bins, radius, min_pts, drop_noise,
-                    bucket, start, s, sp, kind, cid, right, has_left, seed, cnt, tw, tmu, tb, key, order,
+                    n, lab, label_weight, label_scale, num_bins, radius, min_pts, drop_noise, scratch
                 )
             _store_pixel(out, res, counts, b, y, x, k_out, nc, label_c, lab, order, cnt, tw, tmu, tb, redo_above)
         _store_row(out, res, b, y, k_out, redo_above)

@@ -41,6 +41,7 @@ from torch import Tensor
 
 from .cluster_numba import (
     FIRST_SLOTS,
+    _cluster_scratch,
     _label_and_cluster,
     _label_ok,
 )
@@ -89,24 +90,8 @@ def _target_kernel(
     modes = np.empty((n_members, k, 3, block), dt)  # the block's kept modes, per member
     kept = np.empty((n_members, block), np.int64)
     # The clustering's scratch.
-    gw = np.empty(p, dt)
-    gmu = np.empty(p, dt)
-    gb = np.empty(p, dt)
-    bucket = np.empty(p, np.int32)
-    start = np.empty(2 * p + 1, np.int32)
-    s = np.empty(p, dt)
-    sp = np.empty(p, np.int32)
-    kind = np.empty(p, np.int8)
-    cid = np.empty(p, np.int64)
-    right = np.empty(p, np.int64)
-    has_left = np.empty(p, np.bool_)
-    seed = np.empty(p, np.int64)
-    cnt = np.empty(p, dt)
-    tw = np.empty(p, dt)
-    tmu = np.empty(p, dt)
-    tb = np.empty(p, dt)
-    key = np.empty(p, np.float32)
-    order = np.empty(p, np.int64)
+    cl = _cluster_scratch(p, out)
+    gw, gmu, gb, order, cnt, tw, tmu, tb = cl[:8]  # what this kernel uses itself
     res = np.empty((k_out, 3, nw), dt)  # the row's output
     cols = np.empty(block, np.int64)  # the second pass's columns
     lines = np.empty((n_members, nd, 1, nw), dt)  # the row of every member, once needed
@@ -162,8 +147,7 @@ def _target_kernel(
                                 gb[n] = modes[m, i, 2, j]
                                 n += 1
                     nc, label_c = _label_and_cluster(
-                        gw, gmu, gb, n, lab, label_weight, label_scale, num_bins, radius, min_pts, drop_noise,
-                        bucket, start, s, sp, kind, cid, right, has_left, seed, cnt, tw, tmu, tb, key, order,
+                        n, lab, label_weight, label_scale, num_bins, radius, min_pts, drop_noise, cl
                     )
                 _store_pixel(out, res, counts, b, y, x, k_out, nc, label_c, lab, order, cnt, tw, tmu, tb, redo_above)
                 if spill and nc > k_out and n_spill >= 0:
