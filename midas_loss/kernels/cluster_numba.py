@@ -7,10 +7,11 @@ clusters ranked by their total weight rounded to float32 (ties: the cluster lyin
 
 Per pixel the valid points are gathered into scratch and sorted by mu (counting sort into
 buckets, then insertion sort within them); linear passes find the core points, clusters,
-border points and sums. Rows (B * H) run in parallel, each with its own scratch, copying the
-points of 32 pixels at a time into a contiguous block and writing whole output rows. The
-per-pixel steps (:func:`_label_and_cluster`, and the slot writers of :mod:`.slots_numba`) are
-shared with the fused kernel (:mod:`.target_numba`).
+border points and sums. Rows (B * H) run in parallel, each thread with its own scratch
+(:func:`_cluster_scratch`), copying the points of 32 pixels at a time into a contiguous block
+and writing whole output rows. The scratch and the per-pixel steps (:func:`_label_and_cluster`,
+and the slot writers of :mod:`.slots_numba`) are shared with the fused kernel
+(:mod:`.target_numba`).
 
 Without ``max_clusters``, K' (the largest cluster count of any pixel) is known only after
 clustering: the first pass writes ``FIRST_SLOTS`` slots and every pixel's count, then only the
