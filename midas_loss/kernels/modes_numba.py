@@ -44,8 +44,10 @@ def _is_peak(before, value, after, eps, sigma):  # pragma: no cover - compiled
 @njit()
 def _count_kernel(first, step, x, eps, sigma, counts):  # pragma: no cover - compiled
     """Per-pixel peak counts: one pass over the row's D planes, each a contiguous run of W
-    elements; the first and last bin have one neighbour (a missing one is never an edge)."""
+    elements; the first and last bin have one neighbour (the missing one is passed as -inf,
+    never an edge)."""
     nb, nd, nh, nw = x.shape
+    pad = np.full(1, -np.inf, x.dtype)[0]  # in x's dtype: the edge tests stay in that dtype
     c = np.empty(nw, np.int32)  # the row's counts
     for row in range(first, nb * nh, step):
         b = row // nh
@@ -55,13 +57,12 @@ def _count_kernel(first, step, x, eps, sigma, counts):  # pragma: no cover - com
         if nd == 1:
             x0 = x[b, 0, h]
             for w in range(nw):
-                c[w] = np.int32(x0[w] > eps)
+                c[w] += np.int32(_is_peak(pad, x0[w], pad, eps, sigma))
         elif nd > 1:
             x0 = x[b, 0, h]
             x1 = x[b, 1, h]
             for w in range(nw):
-                v = x0[w]
-                c[w] = np.int32((v > eps) & (not (x1[w] - v > sigma)))
+                c[w] += np.int32(_is_peak(pad, x0[w], x1[w], eps, sigma))
             for m in range(1, nd - 1):
                 xp = x[b, m - 1, h]
                 xm = x[b, m, h]
@@ -71,8 +72,7 @@ def _count_kernel(first, step, x, eps, sigma, counts):  # pragma: no cover - com
             xp = x[b, nd - 2, h]
             xm = x[b, nd - 1, h]
             for w in range(nw):
-                v = xm[w]
-                c[w] += np.int32((v > eps) & (not (xp[w] - v > sigma)))
+                c[w] += np.int32(_is_peak(xp[w], xm[w], pad, eps, sigma))
         for w in range(nw):
             counts[b, h, w] = c[w]
 

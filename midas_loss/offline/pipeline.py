@@ -298,7 +298,6 @@ class TargetPool:
     @property
     def in_flight(self) -> int:
         """Images handed over and not yet finished."""
-        self._ready()
         return sum(len(h) for h in self._held)
 
     def _start(self, slot: int | None) -> None:
