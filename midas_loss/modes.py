@@ -51,7 +51,12 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from .core.checks import check_number, check_optional_int, check_volume
+from .core.checks import (
+    check_number,
+    check_optional_int,
+    check_volume,
+    check_volume_values,
+)
 from .core.dtypes import index_dtype
 from .core.slots import EMPTY_SLOT, empty_params, pad_slots
 from .kernels import chunks
@@ -251,13 +256,16 @@ def find_modes(
         >>> find_modes(p)[0, :, :, 0, 0]
         tensor([[1.0000, 2.0000, 0.4000]])
     """
-    prob = check_volume("prob", prob, check_values=check_values)
+    prob = check_volume("prob", prob, check_values=False)
     _check_thresholds(eps, sigma)
     max_modes = check_optional_int("max_modes", max_modes, minimum=1)
     if use_numba(backend, prob):
         from .kernels.modes_numba import find_modes_numba
 
-        return find_modes_numba(prob, eps, sigma, max_modes)
+        # The kernels check the values as they read them.
+        return find_modes_numba(prob, eps, sigma, max_modes, check="prob" if check_values else None)
+    if check_values:
+        check_volume_values("prob", prob)
     b, d, h, w = prob.shape
     parts = [_chunk_modes(prob[:, :, r0:r1], eps, sigma, max_modes) for r0, r1 in _row_chunks(b, d, h, w)]
     out_dtype = torch.promote_types(prob.dtype, torch.float32)
@@ -285,12 +293,13 @@ def count_modes(
         - prob: (B, D, H, W)
         - output: (B, H, W)
     """
-    prob = check_volume("prob", prob)
+    prob = check_volume("prob", prob, check_values=False)
     _check_thresholds(eps, sigma)
     if use_numba(backend, prob):
         from .kernels.modes_numba import count_modes_numba
 
-        return count_modes_numba(prob, eps, sigma)
+        return count_modes_numba(prob, eps, sigma, check="prob")  # checked as it is read
+    check_volume_values("prob", prob)
     b, d, h, w = prob.shape
     counts = []
     for r0, r1 in _row_chunks(b, d, h, w):

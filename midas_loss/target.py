@@ -12,6 +12,7 @@ from .clustering import cluster_modes
 from .core.checks import (
     check_choice,
     check_disparity,
+    check_member_values,
     check_members,
     check_number,
     check_optional_int,
@@ -142,12 +143,16 @@ def midas_target(
     check_choice("backend", backend, BACKENDS)
     only = {k: v for k, v in locals().items() if k in _ONLY_DEFAULTS}
     _check_preset_args(preset, backend, only)
-    members = check_members("member_probs", member_probs, check_values=check_values)
+    # The values are checked where the members are first read: by the fused kernel as it
+    # reads them, else here before the unfused or official path.
+    members = check_members("member_probs", member_probs, check_values=False)
     b, d, h, w = members[0].shape
     disp = check_disparity("disp", disp, b, h, w)
     if disp.device != members[0].device:
         raise ValueError(f"disp: expected device {members[0].device} (that of the volumes), got {disp.device}")
     if preset == "official":
+        if check_values:
+            check_member_values("member_probs", members)
         return official_target(
             members,
             disp,
@@ -182,7 +187,10 @@ def midas_target(
                     members, disp, eps=eps, sigma=sigma, radius=radius, min_pts=int(min_pts),
                     label_weight=label_weight, label_scale=label_scale, max_modes=max_modes,
                     max_clusters=max_clusters, drop_noise=drop_noise,
+                    check="member_probs" if check_values else None,
                 )
+    if check_values:
+        check_member_values("member_probs", members)
     modes = [
         find_modes(m, eps=eps, sigma=sigma, max_modes=max_modes, check_values=False, backend=backend)
         for m in members

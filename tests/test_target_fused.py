@@ -118,6 +118,64 @@ def test_noisy_volumes_many_modes_and_clusters(
     assert wide.shape[1] > 16  # the second pass ran
 
 
+def _cancelling_volume(d: int = 24, h: int = 3, w: int = 16) -> torch.Tensor:
+    """Float64 (1, D, H, W): a peak at every odd bin and a huge bin 1, on which the float64
+    prefix sums cancel, so that the small modes' mu are far off and often out of bin order."""
+    x = RNG.uniform(1, 100, (1, d, h, w))
+    x[:, 1] = 1e17
+    x[:, ::2] *= 0.01
+    return torch.from_numpy(x)
+
+
+def test_bin_order_only_where_mu_increases() -> None:
+    # With min_pts <= 2 the fused kernel may take a member's modes in bin order (the
+    # clustering sorts them by mu, and distinct mu sort alike from either order); it does so
+    # only where their mu increases strictly in bin order, and ranks them otherwise.
+    from midas_loss.kernels.modes_numba import (
+        _DE_BRUIJN_TABLE,
+        _block_modes,
+        _modes_scratch,
+    )
+
+    prob = _cancelling_volume()
+    _, d, h, w = prob.shape
+    ranked = find_modes(prob, eps=0.0, sigma=0.0, backend="numba")  # extraction order
+    x = prob.numpy()
+    scratch = _modes_scratch(d, w, x)
+    res, kept = np.empty((d, 3, w)), np.empty(w, np.int64)
+    cols = np.full(1, -1, np.int64)
+    seen = {True: 0, False: 0}
+    for y in range(h):
+        _block_modes(x, 0, y, 0, cols, w, 0.0, 0.0, d, True, scratch, res, kept, _DE_BRUIJN_TABLE)
+        for j in range(w):
+            n = int(kept[j])
+            mine, theirs = res[:n, :, j], ranked[0, :n, :, y, j].numpy()
+            increasing = bool(np.all(np.diff(np.sort(theirs[:, 1])) > 0))
+            in_bin_order = increasing and bool(np.all(np.diff(mine[:, 1]) > 0))
+            seen[in_bin_order] += 1
+            # The same modes; in extraction order exactly where bin order is not increasing.
+            assert sorted(map(tuple, mine)) == sorted(map(tuple, theirs))
+            if not in_bin_order:
+                np.testing.assert_array_equal(mine, theirs)
+    assert seen[True] and seen[False]  # both cases occur
+
+
+@pytest.mark.parametrize("seed", [2, 3, 9])
+def test_modes_out_of_bin_order_after_cancellation(seed: int) -> None:
+    # Cancelling volumes where the chains' sums depend on the order of a member's modes (ties
+    # in mu): taken in bin order, these pixels would differ from the unfused path.
+    rng = np.random.default_rng(seed)
+    d = int(rng.integers(8, 40))
+    x = rng.uniform(1, 100, (1, d, 4, 16)) * rng.uniform(0.5, 2, (1, d, 4, 16))
+    x[:, int(rng.integers(1, 4))] = 10.0 ** rng.uniform(12, 18)
+    x[:, ::2] *= 0.01
+    members = [torch.from_numpy(x * s) for s in (1.0, 1.5, 0.7)]
+    disp = torch.full((1, 4, 16), 1.0, dtype=torch.float64)
+    for kw in (dict(radius=100.0), dict(radius=1e30, drop_noise=False), dict(min_pts=1, radius=100.0)):
+        kw.update(eps=0.0, sigma=0.0)
+        assert_same(midas_target(members, disp, backend="numba", **kw), unfused(members, disp, **kw))
+
+
 @pytest.mark.parametrize("dtype", DTYPES)
 @pytest.mark.parametrize(
     "kw",

@@ -76,7 +76,18 @@ def check_volume(name: str, value: Any, *, check_values: bool = True) -> Tensor:
     t = check_rank(name, check_floating(name, value), 4, "(B, D, H, W)")
     if t.shape[1] < 1:
         raise ValueError(f"{name}: expected at least one disparity bin (D >= 1), got shape {shape_of(t)}")
-    if check_values and t.numel():
+    if check_values:
+        check_volume_values(name, t)
+    return t
+
+
+def check_volume_values(name: str, t: Tensor) -> None:
+    """The values of a probability volume: finite and non-negative.
+
+    The compiled kernels test the same rule while they read a volume (``v >= 0`` and
+    ``v < inf``, false for NaN) and call this only for a volume that fails, for the message.
+    """
+    if t.numel():
         # One read of the volume and one device sync: ``aminmax`` propagates NaN, +inf shows in
         # the maximum and -inf or a negative entry in the minimum. Only a volume that fails
         # is read again, for the detailed message.
@@ -84,7 +95,12 @@ def check_volume(name: str, value: Any, *, check_values: bool = True) -> Tensor:
         if not bool((low >= 0) & (high < float("inf"))):
             check_finite(name, t)
             check_nonnegative_values(name, t)
-    return t
+
+
+def check_member_values(name: str, members: Sequence[Tensor]) -> None:
+    """:func:`check_volume_values` of every member, named ``name[i]``."""
+    for i, m in enumerate(members):
+        check_volume_values(f"{name}[{i}]", m)
 
 
 def check_logits(name: str, value: Any, *, check_values: bool = False) -> Tensor:
@@ -206,7 +222,7 @@ def check_members(name: str, value: Any, *, check_values: bool = True) -> list[T
     if not members:
         raise ValueError(f"{name}: expected at least one ensemble member, got none")
     for i, m in enumerate(members):
-        check_volume(f"{name}[{i}]", m, check_values=check_values)
+        check_volume(f"{name}[{i}]", m, check_values=False)
     first = members[0]
     for i, m in enumerate(members[1:], start=1):
         if m.shape != first.shape:
@@ -216,6 +232,8 @@ def check_members(name: str, value: Any, *, check_values: bool = True) -> list[T
             )
         if m.device != first.device:
             raise ValueError(f"{name}[{i}]: expected device {first.device}, got {m.device}")
+    if check_values:
+        check_member_values(name, members)
     return members
 
 

@@ -13,7 +13,7 @@ the proof that it equals the paper's loop), for blocks of :data:`BLOCK` pixels o
 4. per pixel, list its peaks (the set bits) with their hills ``[L, R]``; a strict valley shared by two
    neighbouring hills goes to the peak extracted first (the higher one; on a tie the left one,
    as ``argmax`` returns the first maximum); order the peaks by value, descending, ties to the
-   smaller bin (a stable sort), and compute ``w``, ``mu`` and ``b`` of the first K intervals from
+   smaller bin (a stable sort; the fused target may skip it, see :func:`_block_modes`), and compute ``w``, ``mu`` and ``b`` of the first K intervals from
    the prefix sums with the torch code's formulas (``b`` splits the interval at ``floor(mu)``).
 
 The edge and peak tests run in the input's dtype (``eps`` and ``sigma`` are cast to it, as
@@ -30,6 +30,7 @@ import torch
 from torch import Tensor
 
 from .runtime import as_array, njit, run, scalar
+from .values import _lower, _pixel_ok, _raise_invalid, _rows_valid
 
 __all__ = ["count_modes_numba", "find_modes_numba"]
 
@@ -41,40 +42,50 @@ def _is_peak(before, value, after, eps, sigma):  # pragma: no cover - compiled
     return (value > eps) & (not (before - value > sigma)) & (not (after - value > sigma))
 
 
+@njit(inline="always")
+def _count_plane(xp, xm, xn, eps, sigma, c, low, total):  # pragma: no cover - compiled
+    """One plane of :func:`_count_kernel`: the peaks of bins ``xm`` (neighbours ``xp``, ``xn``)
+    added to the counts ``c``, and the value rule's running minimum and sum updated."""
+    for w in range(len(xm)):
+        v = xm[w]
+        c[w] += np.int32(_is_peak(xp[w], v, xn[w], eps, sigma))
+        low[w] = _lower(low[w], v)
+        total[w] += v
+
+
 @njit()
-def _count_kernel(first, step, x, eps, sigma, counts):  # pragma: no cover - compiled
+def _count_kernel(first, step, x, eps, sigma, counts, check, valid):  # pragma: no cover - compiled
     """Per-pixel peak counts: one pass over the row's D planes, each a contiguous run of W
-    elements; the first and last bin have one neighbour (the missing one is passed as -inf,
-    never an edge)."""
+    elements; the first and last bin have one neighbour (the missing one, a plane of -inf, is
+    never an edge). With ``check``, ``valid[row]``: whether the row's values pass (the rule
+    of :mod:`.values`)."""
     nb, nd, nh, nw = x.shape
-    pad = np.full(1, -np.inf, x.dtype)[0]  # in x's dtype: the edge tests stay in that dtype
+    pad = np.full(nw, -np.inf, x.dtype)  # in x's dtype: the edge tests stay in that dtype
     c = np.empty(nw, np.int32)  # the row's counts
+    low = np.empty(nw, x.dtype)  # the value rule's running minimum and sum per pixel
+    total = np.empty(nw, x.dtype)
     for row in range(first, nb * nh, step):
         b = row // nh
         h = row - b * nh
+        x0 = x[b, 0, h]
         for w in range(nw):
             c[w] = 0
+            low[w] = x0[w]
+            total[w] = 0
         if nd == 1:
-            x0 = x[b, 0, h]
-            for w in range(nw):
-                c[w] += np.int32(_is_peak(pad, x0[w], pad, eps, sigma))
+            _count_plane(pad, x0, pad, eps, sigma, c, low, total)
         elif nd > 1:
-            x0 = x[b, 0, h]
-            x1 = x[b, 1, h]
-            for w in range(nw):
-                c[w] += np.int32(_is_peak(pad, x0[w], x1[w], eps, sigma))
+            _count_plane(pad, x0, x[b, 1, h], eps, sigma, c, low, total)
             for m in range(1, nd - 1):
-                xp = x[b, m - 1, h]
-                xm = x[b, m, h]
-                xn = x[b, m + 1, h]
-                for w in range(nw):
-                    c[w] += np.int32(_is_peak(xp[w], xm[w], xn[w], eps, sigma))
-            xp = x[b, nd - 2, h]
-            xm = x[b, nd - 1, h]
-            for w in range(nw):
-                c[w] += np.int32(_is_peak(xp[w], xm[w], pad, eps, sigma))
+                _count_plane(x[b, m - 1, h], x[b, m, h], x[b, m + 1, h], eps, sigma, c, low, total)
+            _count_plane(x[b, nd - 2, h], x[b, nd - 1, h], pad, eps, sigma, c, low, total)
         for w in range(nw):
             counts[b, h, w] = c[w]
+        if check:
+            ok = True
+            for w in range(nw):
+                ok &= _pixel_ok(low[w], total[w])
+            valid[row] = ok
 
 
 #: Pixels of a row handled together: their bins are copied into a contiguous (D + 2, BLOCK)
@@ -136,12 +147,42 @@ def _merge_sort_descending(key, n, order, spare):  # pragma: no cover - compiled
 
 
 @njit(inline="always")
+def _rank_peaks(key, n, nk, order, spare):  # pragma: no cover - compiled
+    """``order[:nk]``: the first ``nk`` of the indices 0..n-1 by ``key`` descending, ties in
+    index order (Algorithm 1's extraction order). Ranks by counting (branch-free) for few
+    peaks; for many, a stable insertion sort of the first ``nk`` places when that is short,
+    else a merge sort (the order is unique, so the three agree)."""
+    if n <= 32:
+        for i in range(n):
+            ki = key[i]
+            r = 0
+            for i2 in range(n):
+                kj = key[i2]
+                r += (kj > ki) | ((kj == ki) & (i2 < i))
+            if r < nk:
+                order[r] = i
+    elif nk <= 8:
+        for i0 in range(n):
+            v = key[i0]
+            i = min(i0, nk)
+            while i > 0 and key[order[i - 1]] < v:
+                if i < nk:
+                    order[i] = order[i - 1]
+                i -= 1
+            if i < nk:
+                order[i] = i0
+    else:
+        _merge_sort_descending(key, n, order, spare)
+
+
+@njit(inline="always")
 def _modes_scratch(nd, block, like):  # pragma: no cover - compiled
     """One thread's scratch for :func:`_block_modes` at D = ``nd``, ``block`` pixels, the dtype
     of the array ``like``: ``buf`` (D + 2, block), ``maps`` (2, D, block) int32 (where left and
     right walks stop), ``bits`` ((D + 63) // 64, block) uint64, ``start`` (block,) int32,
     ``pre`` (2, D + 1, block) float64 (prefix sums), ``ints`` (5, D) int32 (a pixel's hills
-    ``lo`` / ``hi``, the extraction ``order``, sort scratch, peak bins) and ``key`` (D,)."""
+    ``lo`` / ``hi``, the extraction ``order``, sort scratch, peak bins), ``key`` (D,) and
+    ``low`` (block,) (the value rule's running minimum)."""
     return (
         np.empty((nd + 2, block), like.dtype),
         np.empty((2, nd, block), np.int32),
@@ -150,18 +191,22 @@ def _modes_scratch(nd, block, like):  # pragma: no cover - compiled
         np.empty((2, nd + 1, block), np.float64),
         np.empty((5, nd), np.int32),
         np.empty(nd, like.dtype),
+        np.empty(block, like.dtype),
     )
 
 
 @njit(inline="always")
-def _block_modes(x, b, h, w0, cols, nj, eps, sigma, k, scratch, res, kept, table):  # pragma: no cover - compiled
+def _block_modes(x, b, h, w0, cols, nj, eps, sigma, k, any_order, scratch, res, kept, table):  # pragma: no cover - compiled
     """Steps 1-4 for ``nj <= block`` pixels of row ``(b, h)``: columns ``w0 .. w0 + nj - 1`` when
     ``cols[0] < 0``, else columns ``cols[:nj]``. The first
     ``kept[j] = min(n, k)`` modes of pixel j (n its peaks) go to ``res[:kept[j], :, j]`` in the
-    volume's dtype; the slots after them are not written. ``scratch``: from
+    volume's dtype, in extraction order (with ``any_order``, where ``n <= k``, possibly in bin
+    order: then their mu is strictly increasing); the slots after them are not written.
+    Returns whether the block's values pass the rule of :mod:`.values` (gathered columns: only
+    their sums are tested). ``scratch``: from
     :func:`_modes_scratch`; ``res`` (>= k, 3, block), ``kept`` (block,).
     """
-    buf, maps, bits, start, pre, ints, key = scratch
+    buf, maps, bits, start, pre, ints, key, low = scratch
     lmap = maps[0]
     rmap = maps[1]
     lo = ints[0]
@@ -174,7 +219,8 @@ def _block_modes(x, b, h, w0, cols, nj, eps, sigma, k, scratch, res, kept, table
     magic = np.uint64(_DE_BRUIJN)
     pad = -np.inf  # virtual bins -1 and D: never an edge a walk crosses, never a peak
     one = np.uint64(1)
-    # 1. The block's bins, contiguous and padded (the volume's stride along D is H * W).
+    # 1. The block's bins, contiguous and padded (the volume's stride along D is H * W), and
+    #    the value rule's running minimum (contiguous blocks: the first pass).
     for j in range(nj):
         buf[0, j] = pad
         buf[nd + 1, j] = pad
@@ -183,10 +229,16 @@ def _block_modes(x, b, h, w0, cols, nj, eps, sigma, k, scratch, res, kept, table
         for j in range(nj):
             bits[q, j] = 0
     if cols[0] < 0:
+        for j in range(nj):
+            low[j] = x[b, 0, h, w0 + j]
         for m in range(nd):
             for j in range(nj):
-                buf[m + 1, j] = x[b, m, h, w0 + j]
+                p = x[b, m, h, w0 + j]
+                buf[m + 1, j] = p
+                low[j] = _lower(low[j], p)
     else:
+        for j in range(nj):
+            low[j] = 0  # not checked again
         for m in range(nd):
             for j in range(nj):
                 buf[m + 1, j] = x[b, m, h, cols[j]]
@@ -211,7 +263,8 @@ def _block_modes(x, b, h, w0, cols, nj, eps, sigma, k, scratch, res, kept, table
             r = rmap[m + 1, j]
             rmap[m, j] = r if buf[m + 1, j] - buf[m + 2, j] > sigma else m
     # 3. Float64 prefix sums S0[i] = sum_{d < i} p_d, S1[i] = sum_{d < i} d * p_d, vectorized
-    #    over the block, added in the order of the torch code's (`modes._prefix_sums`).
+    #    over the block, added in the order of the torch code's (`modes._prefix_sums`). S0[D]
+    #    is the value rule's sum (its minimum is taken in step 1).
     for j in range(nj):
         v = np.float64(buf[1, j])
         pre[0, 0, j] = 0.0
@@ -224,6 +277,9 @@ def _block_modes(x, b, h, w0, cols, nj, eps, sigma, k, scratch, res, kept, table
             v = np.float64(buf[m + 1, j])
             pre[0, m + 1, j] = pre[0, m, j] + v
             pre[1, m + 1, j] = pre[1, m, j] + v * dm
+    ok = True
+    for j in range(nj):
+        ok &= _pixel_ok(low[j], pre[0, nd, j])
     # 4. Per pixel: its peaks in bin order (set bits, lowest first), shared valleys,
     #    extraction order, interval sums.
     for j in range(nj):
@@ -246,53 +302,51 @@ def _block_modes(x, b, h, w0, cols, nj, eps, sigma, k, scratch, res, kept, table
                     lo[i] += 1
                 else:
                     hi[i - 1] -= 1
-        # Value descending, ties to the smaller bin: ranks by counting (branch-free) for
-        # few peaks; for many, a stable insertion sort of the first min(n, k) places when
-        # that is short, else a merge sort (the order is unique, so the three agree).
+        # The extraction order: by value descending, ties to the smaller bin. With
+        # ``any_order``, a pixel that keeps all its modes writes them in bin order instead,
+        # if their mu (rounded to ``res``'s dtype) is strictly increasing in that order; it
+        # almost always is, the hills being disjoint, and is checked (else ranked after all).
         nk = min(n, k)
-        if n <= 32:
-            for i in range(n):
-                ki = key[i]
-                r = 0
-                for i2 in range(n):
-                    kj = key[i2]
-                    r += (kj > ki) | ((kj == ki) & (i2 < i))
-                if r < nk:
-                    order[r] = i
-        elif nk <= 8:
-            for i0 in range(n):
-                v = key[i0]
-                i = min(i0, nk)
-                while i > 0 and key[order[i - 1]] < v:
-                    if i < nk:
-                        order[i] = order[i - 1]
-                    i -= 1
-                if i < nk:
-                    order[i] = i0
-        else:
-            _merge_sort_descending(key, n, order, spare)
+        ranked = not (any_order and n <= k)
+        while True:
+            if ranked:
+                _rank_peaks(key, n, nk, order, spare)
+            else:
+                for i in range(n):
+                    order[i] = i
+            for s in range(nk):  # the torch code's interval formulas, operation for operation
+                i = order[s]
+                a = lo[i]
+                c = hi[i] + 1
+                w = pre[0, c, j] - pre[0, a, j]
+                w1 = pre[1, c, j] - pre[1, a, j]
+                has_mass = w > 0.0  # prefix sums lose mass below ~1e-16 of the pixel's total
+                w = max(w, 0.0)
+                safe = w if has_mass else 1.0
+                mu = w1 / safe if has_mass else np.float64(pk[i])
+                split = min(max(np.int64(np.floor(mu)), a - 1), c - 1) + 1
+                l0 = pre[0, split, j] - pre[0, a, j]
+                l1 = pre[1, split, j] - pre[1, a, j]
+                spread = (mu * l0 - l1) + ((w1 - l1) - mu * (w - l0))
+                res[s, 0, j] = w
+                res[s, 1, j] = mu
+                res[s, 2, j] = max(spread / safe, 0.0)
+            if ranked:
+                break
+            increasing = True
+            for s in range(1, nk):
+                increasing &= res[s, 1, j] > res[s - 1, 1, j]
+            if increasing:
+                break
+            ranked = True
         kept[j] = nk
-        for s in range(nk):  # the torch code's interval formulas, operation for operation
-            i = order[s]
-            a = lo[i]
-            c = hi[i] + 1
-            w = pre[0, c, j] - pre[0, a, j]
-            w1 = pre[1, c, j] - pre[1, a, j]
-            has_mass = w > 0.0  # prefix sums lose mass below ~1e-16 of the pixel's total
-            w = max(w, 0.0)
-            safe = w if has_mass else 1.0
-            mu = w1 / safe if has_mass else np.float64(pk[i])
-            split = min(max(np.int64(np.floor(mu)), a - 1), c - 1) + 1
-            l0 = pre[0, split, j] - pre[0, a, j]
-            l1 = pre[1, split, j] - pre[1, a, j]
-            spread = (mu * l0 - l1) + ((w1 - l1) - mu * (w - l0))
-            res[s, 0, j] = w
-            res[s, 1, j] = mu
-            res[s, 2, j] = max(spread / safe, 0.0)
+    return ok
 
 
 @njit()
-def _modes_kernel(first, step, x, eps, sigma, k, out, block, table):  # pragma: no cover - compiled
+def _modes_kernel(first, step, x, eps, sigma, k, out, block, table, check, valid):  # pragma: no cover - compiled
+    """Modes (B, K, 3, H, W) into ``out``; with ``check``, ``valid[row]`` as in
+    :func:`_count_kernel`."""
     nb, nd, nh, nw = x.shape
     # Scratch, allocated once per thread (see :func:`~.runtime.run`).
     scratch = _modes_scratch(nd, block, x)
@@ -304,9 +358,10 @@ def _modes_kernel(first, step, x, eps, sigma, k, out, block, table):  # pragma: 
         b = row // nh
         h = row - b * nh
         _load_row(x, b, h, line, 0)
+        ok = True
         for w0 in range(0, nw, block):
             nj = min(block, nw - w0)
-            _block_modes(line, 0, 0, w0, cols, nj, eps, sigma, k, scratch, res, kept, table)
+            ok &= _block_modes(line, 0, 0, w0, cols, nj, eps, sigma, k, False, scratch, res, kept, table)
             for j in range(nj):
                 for s in range(kept[j], k):  # unused slots: the empty slot (0, 0, 1)
                     res[s, 0, j] = 0.0
@@ -317,29 +372,41 @@ def _modes_kernel(first, step, x, eps, sigma, k, out, block, table):  # pragma: 
                 for c in range(3):
                     for j in range(nj):
                         out[b, s, c, h, w0 + j] = res[s, c, j]
+        if check:
+            valid[row] = ok
 
 
-def count_modes_numba(prob: Tensor, eps: float, sigma: float) -> Tensor:
-    """Per-pixel mode counts (B, H, W), int64, of a float32/float64 CPU volume."""
+def count_modes_numba(prob: Tensor, eps: float, sigma: float, check: str | None = None) -> Tensor:
+    """Per-pixel mode counts (B, H, W), int64, of a float32/float64 CPU volume. ``check``: the
+    argument name under which the values are checked as the kernel reads them (None: not)."""
     b, _, h, w = prob.shape
     counts = np.empty((b, h, w), dtype=np.int64)
+    valid = _rows_valid(b * h, check)
     if counts.size:
-        run(_count_kernel, b * h, as_array(prob.contiguous()), scalar(eps, prob.dtype), scalar(sigma, prob.dtype), counts)
+        run(_count_kernel, b * h, as_array(prob.contiguous()), scalar(eps, prob.dtype), scalar(sigma, prob.dtype), counts,
+            check is not None, valid)
+    _raise_invalid(check, valid, prob)
     return torch.from_numpy(counts)
 
 
-def find_modes_numba(prob: Tensor, eps: float, sigma: float, max_modes: int | None) -> Tensor:
+def find_modes_numba(
+    prob: Tensor, eps: float, sigma: float, max_modes: int | None, check: str | None = None
+) -> Tensor:
     """Modes (B, K, 3, H, W) of a float32/float64 CPU volume; K = ``max_modes`` or the largest
-    count over pixels."""
+    count over pixels. ``check``: as in :func:`count_modes_numba` (the first kernel that reads
+    the volume checks it)."""
     b, _, h, w = prob.shape
     x = as_array(prob.contiguous())
     e, s = scalar(eps, prob.dtype), scalar(sigma, prob.dtype)
     if max_modes is None:
-        counts = count_modes_numba(prob, eps, sigma)
+        counts = count_modes_numba(prob, eps, sigma, check)
         k = int(counts.max()) if counts.numel() else 0
+        check = None  # checked
     else:
         k = max_modes
     out = np.empty((b, k, 3, h, w), dtype=x.dtype)
+    valid = _rows_valid(b * h, check)
     if out.size:
-        run(_modes_kernel, b * h, x, e, s, k, out, BLOCK, _DE_BRUIJN_TABLE)
+        run(_modes_kernel, b * h, x, e, s, k, out, BLOCK, _DE_BRUIJN_TABLE, check is not None, valid)
+    _raise_invalid(check, valid, prob)
     return torch.from_numpy(out)

@@ -18,9 +18,14 @@ per-thread scratch only:
    :func:`~midas_loss.kernels.slots_numba._store_pixel` (the code of the clustering kernel:
    the same sort, DBSCAN rules, sums, ranking and label cluster centred on the label).
 
-The points reach the clustering in the same order and with the same values as when the two
-kernels run one after the other (the empty slots that pad each member's modes to a common K
-have ``w = 0`` and never join), so the result is the same bit for bit.
+The points reach the clustering with the same values as when the two kernels run one after
+the other (the empty slots that pad each member's modes to a common K have ``w = 0`` and never
+join), member after member, so the result is the same bit for bit. With ``min_pts <= 2`` a
+pixel that keeps all of a member's modes takes them in bin order, not extraction order, and
+skips their ranking: the clustering sees the points sorted by (mu, point index), and a
+member's modes then have strictly increasing mu in both orders (:func:`_block_modes` checks
+it), so the sorted sequence, the chains and their sums are the same. (DBSCAN's border rule for
+``min_pts > 2`` depends on the point order: those pixels are ranked.)
 
 When ``max_clusters`` is None the number of output slots K' is the largest cluster count over
 all pixels, known only at the end: as in the clustering kernel, a first pass writes at most
@@ -54,6 +59,7 @@ from .modes_numba import (
 )
 from .runtime import as_array, njit, run, scalar, typed_list
 from .slots_numba import _slot, _store_pixel, _store_row, widen_slots
+from .values import _block_ok, _raise_invalid, _rows_valid
 
 __all__ = ["target_numba"]
 
@@ -66,7 +72,7 @@ SPILL_PER_PIXEL = 2
 @njit()
 def _target_kernel(
     first, step, xs, label, num_bins, eps, sigma, k, radius, min_pts, label_weight, label_scale, drop_noise, redo_above, out,
-    counts, spill, spill_x, spill_v, spill_n, block, table,
+    counts, spill, spill_x, spill_v, spill_n, block, table, check, valid,
 ):  # pragma: no cover - compiled (numba does not report coverage)
     """Target of every pixel from the members ``xs`` (a typed list of M (B, D, H, W) volumes) and
     the labels ``label`` (B, H, W), ``k`` modes at most per member and pixel.
@@ -79,6 +85,10 @@ def _target_kernel(
     spill list instead, ``spill_n[row]`` entries of ``spill_x`` (column, slot) and ``spill_v``
     (w, mu, b); a row whose list would outgrow its capacity gets ``spill_n[row] = -1`` (its
     pixels need the second pass).
+
+    ``check`` (first pass only): every row of every member is read, and ``valid[row]`` says
+    whether all its values pass the rule of :mod:`.values` (Algorithm 1's blocks test it; a
+    block without labels, which needs no modes, is tested alone).
     """
     n_members = len(xs)
     nb, nd, nh, nw = xs[0].shape
@@ -93,12 +103,16 @@ def _target_kernel(
     cl = _cluster_scratch(p, out)
     gw, gmu, gb, order, cnt, tw, tmu, tb = cl[:8]  # what this kernel uses itself
     res = np.empty((k_out, 3, nw), dt)  # the row's output
+    any_order = min_pts <= 2  # the chains depend on the points' mu order only (see above)
     cols = np.empty(block, np.int64)  # the second pass's columns
+    low = np.empty(block, dt)  # the value rule's scratch, for blocks without labels
+    total = np.empty(block, dt)
     lines = np.empty((n_members, nd, 1, nw), dt)  # the row of every member, once needed
     for row in range(first, nb * nh, step):
         b = row // nh
         y = row - b * nh
         loaded = False
+        ok = True  # the row's values pass (with ``check``)
         n_spill = 0  # entries in the row's spill list; -1: it overflowed
         pos = 0  # the next column of the row
         while pos < nw:
@@ -123,13 +137,18 @@ def _target_kernel(
             for j in range(nj):
                 lab = label[b, y, w0 + j if cols[0] < 0 else cols[j]]
                 any_label |= _label_ok(lab, num_bins)
-            if any_label:  # no label in the block: no target, no modes needed
-                if not loaded:
-                    for m in range(n_members):
-                        _load_row(xs[m], b, y, lines, m)
-                    loaded = True
+            if (any_label or check) and not loaded:
                 for m in range(n_members):
-                    _block_modes(lines, m, 0, w0, cols, nj, eps, sigma, k, scratch, modes[m], kept[m], table)
+                    _load_row(xs[m], b, y, lines, m)
+                loaded = True
+            if any_label:  # no label in the block: no target, no modes needed
+                for m in range(n_members):
+                    ok &= _block_modes(
+                        lines, m, 0, w0, cols, nj, eps, sigma, k, any_order, scratch, modes[m], kept[m], table
+                    )
+            elif check:  # only the values
+                for m in range(n_members):
+                    ok &= _block_ok(lines, m, w0, nj, low, total)
             for j in range(nj):
                 x = w0 + j if cols[0] < 0 else cols[j]
                 lab = label[b, y, x]
@@ -164,6 +183,8 @@ def _target_kernel(
         _store_row(out, res, b, y, k_out, redo_above)
         if spill:
             spill_n[row] = n_spill
+        if check:
+            valid[row] = ok
 
 
 def target_numba(
@@ -179,6 +200,7 @@ def target_numba(
     max_modes: int | None,
     max_clusters: int | None,
     drop_noise: bool,
+    check: str | None = None,
 ) -> Tensor:
     """:func:`midas_loss.midas_target` (paper preset) with the fused kernel on validated inputs.
 
@@ -186,7 +208,8 @@ def target_numba(
     are read in place when contiguous (else copied). ``disp`` is converted to that dtype.
     ``radius`` is clamped to the dtype's largest finite value, as
     :func:`midas_loss.cluster_modes` does. The kernel is compiled once per dtype, whatever the
-    number of members.
+    number of members. ``check``: the members' argument name, under which their values are
+    checked as the kernel reads them (None: not checked).
 
     Shape:
         - members: M x (B, D, H, W)
@@ -211,9 +234,11 @@ def target_numba(
     spill_x = np.empty((b_ * h, cap, 2), dtype=np.int32)
     spill_v = np.empty((b_ * h, cap, 3), dtype=out.numpy().dtype)
     spill_n = np.zeros(b_ * h, dtype=np.int64)
+    valid = _rows_valid(b_ * h, check)
     if counts.size:
         run(_target_kernel, b_ * h, xs, label, *args, -1, as_array(out), counts, spill, spill_x, spill_v, spill_n, BLOCK,
-            _DE_BRUIJN_TABLE)
+            _DE_BRUIJN_TABLE, check is not None, valid)
+    _raise_invalid(check, valid, members)
     if max_clusters is not None:
         return out
     full, more = widen_slots(out, counts)
@@ -231,5 +256,5 @@ def target_numba(
     if bool(overflowed.any()):
         counts.reshape(b_ * h, w)[~overflowed.numpy()] = 0  # only the overflowed rows again
         run(_target_kernel, b_ * h, xs, label, *args, slots, as_array(full), counts, False, spill_x, spill_v, spill_n,
-            BLOCK, _DE_BRUIJN_TABLE)
+            BLOCK, _DE_BRUIJN_TABLE, False, valid)
     return full
