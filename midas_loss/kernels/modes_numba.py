@@ -8,7 +8,7 @@ the proof that it equals the paper's loop), for blocks of :data:`BLOCK` pixels o
 2. in passes vectorized across the block's pixels, find for every bin where a left walk from
    it stops (the start of the ascending run ending there), where a right walk stops (the end
    of the descending run starting there), and whether it is a peak (``p > eps``, left edge not
-   descending, right edge not ascending; kept as 64-bit sets);
+   descending, right edge not ascending; kept as sets of 32-bit words);
 3. float64 prefix sums of ``p`` and ``d * p``, vectorized across the block;
 4. per pixel, list its peaks (the set bits) with their hills ``[L, R]``; a strict valley shared by two
    neighbouring hills goes to the peak extracted first (the higher one; on a tie the left one,
@@ -93,7 +93,7 @@ def _count_kernel(first, step, x, eps, sigma, counts, check, valid):  # pragma: 
 #: Passed to the kernel as an argument: compiled in as a constant it ran ~25% slower.
 BLOCK = 32
 
-# Trailing-zero count of an isolated 64-bit bit by a de Bruijn multiplication.
+# Trailing-zero count of an isolated bit of a 64-bit word by a de Bruijn multiplication.
 _DE_BRUIJN = 0x03F79D71B4CB0A89
 _DE_BRUIJN_TABLE = np.zeros(64, np.int64)
 for _i in range(64):
@@ -179,19 +179,21 @@ def _rank_peaks(key, n, nk, order, spare):  # pragma: no cover - compiled
 def _modes_scratch(nd, block, like):  # pragma: no cover - compiled
     """One thread's scratch for :func:`_block_modes` at D = ``nd``, ``block`` pixels, the dtype
     of the array ``like``: ``buf`` (D + 2, block), ``maps`` (2, D, block) int32 (where left and
-    right walks stop), ``bits`` ((D + 63) // 64, block) uint64, ``start`` (block,) int32,
+    right walks stop), ``bits`` ((D + 31) // 32, block) uint32, ``start`` (block,) int32,
     ``pre`` (2, D + 1, block) float64 (prefix sums), ``ints`` (5, D) int32 (a pixel's hills
     ``lo`` / ``hi``, the extraction ``order``, sort scratch, peak bins), ``key`` (D,) and
-    ``low`` (block,) (the value rule's running minimum)."""
+    ``low`` (block,) (the value rule's running minimum) and ``acc`` (2, block) float64 (the
+    running prefix sums)."""
     return (
         np.empty((nd + 2, block), like.dtype),
         np.empty((2, nd, block), np.int32),
-        np.empty(((nd + 63) // 64, block), np.uint64),
+        np.empty(((nd + 31) // 32, block), np.uint32),
         np.empty(block, np.int32),
         np.empty((2, nd + 1, block), np.float64),
         np.empty((5, nd), np.int32),
         np.empty(nd, like.dtype),
         np.empty(block, like.dtype),
+        np.empty((2, block), np.float64),
     )
 
 
@@ -206,7 +208,7 @@ def _block_modes(x, b, h, w0, cols, nj, eps, sigma, k, any_order, scratch, res, 
     their sums are tested). ``scratch``: from
     :func:`_modes_scratch`; ``res`` (>= k, 3, block), ``kept`` (block,).
     """
-    buf, maps, bits, start, pre, ints, key, low = scratch
+    buf, maps, bits, start, pre, ints, key, low, acc = scratch
     lmap = maps[0]
     rmap = maps[1]
     lo = ints[0]
@@ -215,7 +217,7 @@ def _block_modes(x, b, h, w0, cols, nj, eps, sigma, k, any_order, scratch, res, 
     spare = ints[3]
     pk = ints[4]
     nd = x.shape[1]
-    nq = (nd + 63) // 64  # 64-bit words of peak flags per pixel
+    nq = (nd + 31) // 32  # 32-bit words of peak flags per pixel (32-bit lanes: twice as many per vector)
     magic = np.uint64(_DE_BRUIJN)
     pad = -np.inf  # virtual bins -1 and D: never an edge a walk crosses, never a peak
     one = np.uint64(1)
@@ -229,12 +231,17 @@ def _block_modes(x, b, h, w0, cols, nj, eps, sigma, k, any_order, scratch, res, 
         for j in range(nj):
             bits[q, j] = 0
     if cols[0] < 0:
+        # Through views starting at column w0: indexed by the loop variable alone, the accesses
+        # are known to be contiguous (``w0 + j`` might wrap around, and compiles to a gather).
+        first = x[b, 0, h, w0:]
         for j in range(nj):
-            low[j] = x[b, 0, h, w0 + j]
+            low[j] = first[j]
         for m in range(nd):
+            src = x[b, m, h, w0:]
+            dst = buf[m + 1]
             for j in range(nj):
-                p = x[b, m, h, w0 + j]
-                buf[m + 1, j] = p
+                p = src[j]
+                dst[j] = p
                 low[j] = _lower(low[j], p)
     else:
         for j in range(nj):
@@ -245,8 +252,8 @@ def _block_modes(x, b, h, w0, cols, nj, eps, sigma, k, any_order, scratch, res, 
     # 2. Vectorized over the block's pixels: where a left walk from each bin stops
     #    (``lmap``), peak flags as bit sets, and where a right walk stops (``rmap``).
     for m in range(nd):
-        q = m >> 6
-        sh = np.uint64(m & 63)
+        q = m >> 5
+        sh = np.uint32(m & 31)
         for j in range(nj):
             v = buf[m + 1, j]
             pv = buf[m, j]
@@ -255,7 +262,7 @@ def _block_modes(x, b, h, w0, cols, nj, eps, sigma, k, any_order, scratch, res, 
             s = s if v - pv > sigma else m
             start[j] = s
             lmap[m, j] = s
-            bits[q, j] |= np.uint64(_is_peak(pv, v, nv, eps, sigma)) << sh
+            bits[q, j] |= np.uint32(_is_peak(pv, v, nv, eps, sigma)) << sh
     for j in range(nj):
         rmap[nd - 1, j] = nd - 1
     for m in range(nd - 2, -1, -1):
@@ -265,18 +272,32 @@ def _block_modes(x, b, h, w0, cols, nj, eps, sigma, k, any_order, scratch, res, 
     # 3. Float64 prefix sums S0[i] = sum_{d < i} p_d, S1[i] = sum_{d < i} d * p_d, vectorized
     #    over the block, added in the order of the torch code's (`modes._prefix_sums`). S0[D]
     #    is the value rule's sum (its minimum is taken in step 1).
+    #    The running sums live in ``acc``: read back from ``pre``, row m + 1 from row m, the
+    #    compiler's overlap test of the two rows (hoisted over all m) fails, and the loop ran
+    #    unvectorized.
+    a0 = acc[0]
+    a1 = acc[1]
     for j in range(nj):
         v = np.float64(buf[1, j])
         pre[0, 0, j] = 0.0
         pre[1, 0, j] = 0.0
-        pre[0, 1, j] = v
-        pre[1, 1, j] = v * 0.0
+        a0[j] = v
+        a1[j] = v * 0.0
+        pre[0, 1, j] = a0[j]
+        pre[1, 1, j] = a1[j]
     for m in range(1, nd):
         dm = np.float64(m)
+        src = buf[m + 1]
+        d0 = pre[0, m + 1]
+        d1 = pre[1, m + 1]
         for j in range(nj):
-            v = np.float64(buf[m + 1, j])
-            pre[0, m + 1, j] = pre[0, m, j] + v
-            pre[1, m + 1, j] = pre[1, m, j] + v * dm
+            v = np.float64(src[j])
+            s0 = a0[j] + v
+            s1 = a1[j] + v * dm
+            a0[j] = s0
+            a1[j] = s1
+            d0[j] = s0
+            d1[j] = s1
     ok = True
     for j in range(nj):
         ok &= _pixel_ok(low[j], pre[0, nd, j])
@@ -285,10 +306,10 @@ def _block_modes(x, b, h, w0, cols, nj, eps, sigma, k, any_order, scratch, res, 
     for j in range(nj):
         n = 0
         for q in range(nq):
-            word = bits[q, j]
+            word = np.uint64(bits[q, j])
             while word != 0:
                 t = word & (~word + one)  # lowest set bit
-                m = q * 64 + table[(t * magic) >> np.uint64(58)]
+                m = q * 32 + table[(t * magic) >> np.uint64(58)]
                 lo[n] = lmap[m, j]
                 hi[n] = rmap[m, j]
                 key[n] = buf[m + 1, j]
@@ -370,8 +391,9 @@ def _modes_kernel(first, step, x, eps, sigma, k, out, block, table, check, valid
             # 4. The block's results, a contiguous run of each output plane.
             for s in range(k):
                 for c in range(3):
+                    dst = out[b, s, c, h, w0:]  # a view: contiguous stores (see step 1)
                     for j in range(nj):
-                        out[b, s, c, h, w0 + j] = res[s, c, j]
+                        dst[j] = res[s, c, j]
         if check:
             valid[row] = ok
 

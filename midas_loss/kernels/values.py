@@ -42,12 +42,14 @@ def _block_ok(lines, i, w0, nj, low, total):  # pragma: no cover - compiled
     """Whether the bins of columns ``w0 .. w0 + nj - 1`` of the row copy ``lines[i]`` (D, 1, W)
     pass; ``low`` and ``total`` are scratch of at least ``nj`` entries. For the blocks that need
     no modes (no label in the fused target)."""
+    first = lines[i, 0, 0, w0:]  # views: contiguous loads (``w0 + j`` might wrap around)
     for j in range(nj):
-        low[j] = lines[i, 0, 0, w0 + j]
+        low[j] = first[j]
         total[j] = 0
     for m in range(lines.shape[1]):
+        src = lines[i, m, 0, w0:]
         for j in range(nj):
-            v = lines[i, m, 0, w0 + j]
+            v = src[j]
             low[j] = _lower(low[j], v)
             total[j] += v
     ok = True
