@@ -34,6 +34,9 @@ from .slots_numba import EMPTY_B, EMPTY_MU, EMPTY_W
 
 __all__ = ["official_target_numba"]
 
+#: Side of the tiles in which the kernel transposes a row of a member (bins x pixels).
+TILE = 16
+
 
 @njit()
 def _cascade(v, lo, hi, npts, lp, zero):  # pragma: no cover - compiled
@@ -280,10 +283,15 @@ def _official_kernel(first, step, xs, disp, c, bins, split_rounds, cluster_round
         h = row - bi * nh
         for m in range(nm):
             xm = xs[m][bi]
-            for d in range(nd):
-                xr = xm[d, h]
-                for j in range(nw):
-                    buf[j, d] = xr[j]
+            # The row transposed to (W, D) in tiles of TILE x TILE: a tile's TILE lines of
+            # ``buf`` stay in the L1 cache while TILE planes are written into them (one plane
+            # at a time, every store went to another line: a third of the kernel's time).
+            for d0 in range(0, nd, TILE):
+                for j0 in range(0, nw, TILE):
+                    for d in range(d0, min(d0 + TILE, nd)):
+                        xr = xm[d, h, j0:]
+                        for j in range(min(TILE, nw - j0)):
+                            buf[j0 + j, d] = xr[j]
             for j in range(nw):
                 _split_pixel(buf[j], nd, split_rounds, c, bins, s0, s2,
                              cst, ckey, ckint, cflag, pw[j], pmu[j], pb[j], m * split_rounds)

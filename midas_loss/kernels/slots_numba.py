@@ -26,8 +26,19 @@ EMPTY_W, EMPTY_MU, EMPTY_B = EMPTY_SLOT
 
 @njit(inline="always")
 def _slot(c, label_c, lab, cnt, tw, tmu, tb):  # pragma: no cover - compiled
-    """(w, mu, b) of cluster ``c``: the means of its points, mu the label for the label's cluster."""
-    return tw[c] / cnt[c], lab if c == label_c else tmu[c] / cnt[c], tb[c] / cnt[c]
+    """(w, mu, b) of cluster ``c``: the means of its points, mu the label for the label's cluster.
+
+    The arrays are read here and only scalars reach :func:`_means`: an array passed on to an
+    inlined helper inside a loop costs a reference count increment and decrement (atomic) per
+    array and iteration, which was a tenth of the fused target's time.
+    """
+    return _means(cnt[c], tw[c], tmu[c], tb[c], c == label_c, lab)
+
+
+@njit(inline="always")
+def _means(n, w_sum, mu_sum, b_sum, is_label, lab):  # pragma: no cover - compiled
+    """A cluster's (w, mu, b) from its size and sums; mu is the label for the label's cluster."""
+    return w_sum / n, lab if is_label else mu_sum / n, b_sum / n
 
 
 @njit(inline="always")
@@ -35,7 +46,8 @@ def _write_slots(res, x, k_out, nc, label_c, lab, order, cnt, tw, tmu, tb):  # p
     """Pixel ``x``'s ranked cluster means into ``res[:, :, x]``, then empty slots (0, 0, 1)."""
     for j in range(k_out):
         if j < nc:
-            res[j, 0, x], res[j, 1, x], res[j, 2, x] = _slot(order[j], label_c, lab, cnt, tw, tmu, tb)
+            c = order[j]
+            res[j, 0, x], res[j, 1, x], res[j, 2, x] = _means(cnt[c], tw[c], tmu[c], tb[c], c == label_c, lab)
         else:
             res[j, 0, x] = EMPTY_W
             res[j, 1, x] = EMPTY_MU
