@@ -143,16 +143,14 @@ def midas_target(
     check_choice("backend", backend, BACKENDS)
     only = {k: v for k, v in locals().items() if k in _ONLY_DEFAULTS}
     _check_preset_args(preset, backend, only)
-    # The values are checked where the members are first read: by the fused kernel as it
-    # reads them, else here before the unfused or official path.
+    # The values are checked where the members are first read: by the compiled kernels as they
+    # read them, else before the vectorized code (the official preset: in official_target).
     members = check_members("member_probs", member_probs, check_values=False)
     b, d, h, w = members[0].shape
     disp = check_disparity("disp", disp, b, h, w)
     if disp.device != members[0].device:
         raise ValueError(f"disp: expected device {members[0].device} (that of the volumes), got {disp.device}")
     if preset == "official":
-        if check_values:
-            check_member_values("member_probs", members)
         return official_target(
             members,
             disp,
@@ -165,7 +163,7 @@ def midas_target(
             cluster_rounds=cluster_rounds,
             label_repeats=label_repeats,
             backend=backend,
-            check_values=False,
+            check_values=check_values,
         )
     if len({m.dtype for m in members}) == 1:
         # One dtype (else the unfused path promotes the members' modes): the fused kernel when

@@ -31,6 +31,7 @@ from torch import Tensor
 
 from .runtime import as_array, njit, run, typed_list
 from .slots_numba import EMPTY_B, EMPTY_MU, EMPTY_W
+from .values import _lower, _pixel_ok, _raise_invalid, _rows_valid
 
 __all__ = ["official_target_numba"]
 
@@ -68,9 +69,12 @@ def _cascade(v, lo, hi, npts, lp, zero):  # pragma: no cover - compiled
 
 
 @njit()
-def _split_pixel(xp, nd, rounds, c, bins, s0, s2, cst, ckey, ckint, cflag,
+def _split_pixel(buf, j, nd, rounds, c, bins, s0, s2, cst, ckey, ckint, cflag,
                  pw, pmu, pb, base):  # pragma: no cover - compiled
-    """Official mode split of one pixel's bins ``xp`` into slots ``base .. base + rounds``.
+    """Official mode split of pixel j's bins ``buf[j]`` into its slots ``base .. base + rounds``
+    of ``pw``, ``pmu``, ``pb`` (W, slots). The arrays are indexed with ``j``, not passed as
+    rows: each row view costs two atomic reference counts per pixel. Returns whether the bins
+    pass the rule of :mod:`.values`.
 
     ``c`` holds the dtype's constants (eps, -eps, radius, label weight, label scale, label
     repeats, 0, 1, 2); ``cflag`` bit 1: the cell's first bin was removed, bit 2: the cell was
@@ -88,24 +92,28 @@ def _split_pixel(xp, nd, rounds, c, bins, s0, s2, cst, ckey, ckint, cflag,
     cst[0] = 0
     ncell = 1
     run_max = zero
-    nxt = xp[1] - xp[0] if last > 0 else zero
+    nxt = buf[j, 1] - buf[j, 0] if last > 0 else zero
+    low = buf[j, 0]  # the value rule's running minimum and sum
+    total = buf[j, 0] + buf[j, last] if last > 0 else buf[j, 0]
     for d in range(1, last):
+        low = _lower(low, buf[j, d])
+        total += buf[j, d]
         cur = nxt  # diff[d]
-        nxt = xp[d + 1] - xp[d]  # diff[d + 1]
+        nxt = buf[j, d + 1] - buf[j, d]  # diff[d + 1]
         if ((cur < eps) & (nxt > eps)) | ((cur < neps) & (nxt > neps)):
             start = cst[ncell - 1]
             ckint[ncell - 1] = run_max
-            ckey[ncell - 1] = max(xp[start], run_max)
+            ckey[ncell - 1] = max(buf[j, start], run_max)
             cflag[ncell - 1] = 0
             cst[ncell] = d
             ncell += 1
             run_max = zero
         else:
-            run_max = max(xp[d], run_max)
+            run_max = max(buf[j, d], run_max)
     if last > 0:
-        run_max = max(xp[last], run_max)
+        run_max = max(buf[j, last], run_max)
     ckint[ncell - 1] = run_max
-    ckey[ncell - 1] = max(xp[cst[ncell - 1]], run_max)
+    ckey[ncell - 1] = max(buf[j, cst[ncell - 1]], run_max)
     cflag[ncell - 1] = 0
     k = 0
     while k < rounds:
@@ -122,17 +130,17 @@ def _split_pixel(xp, nd, rounds, c, bins, s0, s2, cst, ckey, ckint, cflag,
         own_end = cst[best + 1] - 1 if ext else last
         hi = own_end + 1 if ext else own_end
         # the cell's suffix sums, from its end towards its start (as the vectorized scan)
-        carry0 = xp[own_end]
-        carry2 = bins[own_end] * xp[own_end]
+        carry0 = buf[j, own_end]
+        carry2 = bins[own_end] * buf[j, own_end]
         s0[own_end] = carry0
         s2[own_end] = carry2
         for d in range(own_end - 1, lo - 1, -1):
-            carry0 = xp[d] + carry0
-            carry2 = bins[d] * xp[d] + carry2
+            carry0 = buf[j, d] + carry0
+            carry2 = bins[d] * buf[j, d] + carry2
             s0[d] = carry0
             s2[d] = carry2
-        p_lo = xp[lo] * (one if cflag[best] & 1 else zero)
-        p_hi = xp[hi] * (one if ext and not cflag[best + 1] & 2 else zero)
+        p_lo = buf[j, lo] * (one if cflag[best] & 1 else zero)
+        p_hi = buf[j, hi] * (one if ext and not cflag[best + 1] & 2 else zero)
         lo_f = bins[lo]
         hi_f = bins[hi]
         mass = (s0[lo] - p_lo) + p_hi
@@ -151,13 +159,13 @@ def _split_pixel(xp, nd, rounds, c, bins, s0, s2, cst, ckey, ckint, cflag,
         if b < zero:
             b = zero
         if mass >= eps:
-            pw[base + k] = mass
-            pmu[base + k] = mu
-            pb[base + k] = b
+            pw[j, base + k] = mass
+            pmu[j, base + k] = mu
+            pb[j, base + k] = b
         else:
-            pw[base + k] = zero
-            pmu[base + k] = zero
-            pb[base + k] = one
+            pw[j, base + k] = zero
+            pmu[j, base + k] = zero
+            pb[j, base + k] = one
         # remove the cell; its right neighbour loses its first bin
         ckey[best] = -one
         cflag[best] |= 2
@@ -166,15 +174,17 @@ def _split_pixel(xp, nd, rounds, c, bins, s0, s2, cst, ckey, ckint, cflag,
             cflag[best + 1] |= 1
         k += 1
     for r in range(k, rounds):
-        pw[base + r] = zero
-        pmu[base + r] = zero
-        pb[base + r] = one
+        pw[j, base + r] = zero
+        pmu[j, base + r] = zero
+        pb[j, base + r] = one
+    return _pixel_ok(_lower(low, buf[j, last]), total)
 
 
 @njit()
-def _cluster_pixel(pw, pmu, pb, npts, label, c, min_pts, rounds, lp, sw, smu, sb, sm, sidx,
+def _cluster_pixel(pw, pmu, pb, jj, npts, label, c, min_pts, rounds, lp, sw, smu, sb, sm, sidx,
                    alive, linkr, linkl, tw, tmu, tb, res):  # pragma: no cover - compiled
-    """Official clustering of one pixel's member slots and finite ``label`` into ``res``."""
+    """Official clustering of pixel jj's member slots (``pw[jj]``, ...) and finite ``label``
+    into ``res``."""
     radius = c[2]
     zero = c[6]
     one = c[7]
@@ -183,9 +193,9 @@ def _cluster_pixel(pw, pmu, pb, npts, label, c, min_pts, rounds, lp, sw, smu, sb
     nv = 0
     for i in range(npts):
         if i < num:
-            if not pw[i] > zero:
+            if not pw[jj, i] > zero:
                 continue
-            w, m, b, mult = pw[i], pmu[i], pb[i], one
+            w, m, b, mult = pw[jj, i], pmu[jj, i], pb[jj, i], one
         else:
             w, m, b, mult = c[3], label, c[4], c[5]
         j = nv
@@ -249,7 +259,12 @@ def _cluster_pixel(pw, pmu, pb, npts, label, c, min_pts, rounds, lp, sw, smu, sb
 
 
 @njit()
-def _official_kernel(first, step, xs, disp, c, bins, split_rounds, cluster_rounds, min_pts, lp, out):  # pragma: no cover - compiled
+def _official_kernel(
+    first, step, xs, disp, c, bins, split_rounds, cluster_rounds, min_pts, lp, out, check, valid
+):  # pragma: no cover - compiled
+    """The official target of rows ``first, first + step, ...`` into ``out``; with ``check``,
+    ``valid[row]``: whether the row's values pass the rule of :mod:`.values` (tested by the
+    split's scan of each pixel)."""
     nm = len(xs)
     x = xs[0]
     nb, nd, nh, nw = x.shape
@@ -281,6 +296,7 @@ def _official_kernel(first, step, xs, disp, c, bins, split_rounds, cluster_round
     for row in range(first, nb * nh, step):
         bi = row // nh
         h = row - bi * nh
+        ok = True
         for m in range(nm):
             xm = xs[m][bi]
             # The row transposed to (W, D) in tiles of TILE x TILE: a tile's TILE lines of
@@ -293,12 +309,12 @@ def _official_kernel(first, step, xs, disp, c, bins, split_rounds, cluster_round
                         for j in range(min(TILE, nw - j0)):
                             buf[j0 + j, d] = xr[j]
             for j in range(nw):
-                _split_pixel(buf[j], nd, split_rounds, c, bins, s0, s2,
-                             cst, ckey, ckint, cflag, pw[j], pmu[j], pb[j], m * split_rounds)
+                ok &= _split_pixel(buf, j, nd, split_rounds, c, bins, s0, s2,
+                                   cst, ckey, ckint, cflag, pw, pmu, pb, m * split_rounds)
         for j in range(nw):
             label = disp[bi, h, j]
             if np.isfinite(label):
-                _cluster_pixel(pw[j], pmu[j], pb[j], npts, label, c, min_pts, cluster_rounds, lp,
+                _cluster_pixel(pw, pmu, pb, j, npts, label, c, min_pts, cluster_rounds, lp,
                                sw, smu, sb, sm, sidx, alive, linkr, linkl, tw, tmu, tb, res)
                 for k in range(cluster_rounds):
                     for ch in range(3):
@@ -308,6 +324,8 @@ def _official_kernel(first, step, xs, disp, c, bins, split_rounds, cluster_round
                     out[bi, k, 0, h, j] = EMPTY_W
                     out[bi, k, 1, h, j] = EMPTY_MU
                     out[bi, k, 2, h, j] = EMPTY_B
+        if check:
+            valid[row] = ok
 
 
 def official_target_numba(
@@ -323,8 +341,10 @@ def official_target_numba(
     cluster_rounds: int,
     label_repeats: int,
     sum_level_power: int,
+    check: str | None = None,
 ) -> Tensor:
-    """The official preset's target of stacked member volumes (validated by the caller).
+    """The official preset's target of stacked member volumes (validated by the caller; their
+    values, when ``check`` names them, by the kernel as it reads them).
 
     Args:
         members: The members' probability volumes, of one dtype (float32 or float64), on the
@@ -362,8 +382,10 @@ def official_target_numba(
         dtype=np_dtype,
     )
     bins = np.arange(nd, dtype=np_dtype)
+    valid = _rows_valid(nb * nh, check)
     run(
         _official_kernel, nb * nh, xs, lab, consts, bins, int(split_rounds), int(cluster_rounds),
-        int(min_pts), int(sum_level_power), as_array(out),
+        int(min_pts), int(sum_level_power), as_array(out), check is not None, valid,
     )
+    _raise_invalid(check, valid, members)
     return out

@@ -17,6 +17,7 @@ from torch import Tensor
 
 from ..core.checks import (
     check_disparity,
+    check_member_values,
     check_members,
     check_number,
     check_same_device,
@@ -77,7 +78,9 @@ def official_target(
         - disp: (B, H, W)
         - output: (B, cluster_rounds, 3, H, W)
     """
-    members = check_members("member_probs", member_probs, check_values=check_values)
+    # The values are checked by the compiled kernel as it reads them, else before the
+    # vectorized code.
+    members = check_members("member_probs", member_probs, check_values=False)
     batch, _, height, width = members[0].shape
     disp = check_disparity("disp", disp, batch, height, width)
     check_same_device(("member_probs", "disp"), (members[0], disp))
@@ -112,7 +115,10 @@ def official_target(
                 cluster_rounds=cluster_rounds,
                 label_repeats=label_repeats,
                 sum_level_power=sum_level_power(len(members) * split_rounds + 1),
+                check="member_probs" if check_values else None,
             )
+    if check_values:
+        check_member_values("member_probs", members)
     modes = [official_find_modes(m, eps=eps, rounds=split_rounds, check_values=False) for m in members]
     return official_cluster_modes(
         torch.cat(modes, 1),
