@@ -229,8 +229,9 @@ def find_modes(
         max_modes: Keep only the first ``max_modes`` modes of each pixel (extraction order,
             i.e. the strongest peaks). The output then has exactly ``K = max_modes`` slots.
             ``None`` keeps every mode; ``K`` is then the largest count over all pixels.
-        check_values: Validate finiteness and signs (one device sync). Turn off in hot loops
-            where the volume is known to be valid.
+        check_values: Validate finiteness and signs (one device sync; the compiled CPU kernel
+            tests them as it reads the volume). Turn off in hot loops where the volume is
+            known to be valid.
         backend: ``"auto"``: the compiled numba kernel for float32/float64 CPU volumes when
             numba is installed (``pip install "midas-loss[fast]"``), else the vectorized torch
             code. ``"torch"`` or ``"numba"`` force one (``"numba"`` raises where it cannot

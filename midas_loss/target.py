@@ -115,7 +115,9 @@ def midas_target(
         max_clusters: Output slots (``None``: as many as the busiest pixel needs).
         drop_noise: Drop DBSCAN noise (``False``: the ablation without filtering).
         preset: ``"paper"`` or ``"official"``.
-        check_values: Validate that the volumes are finite and non-negative (one sync).
+        check_values: Validate that the volumes are finite and non-negative (one sync; the
+            compiled CPU kernels test them as they read the volumes, even where no label needs
+            their modes).
         backend: ``"auto"`` (compiled CPU kernels for float32/float64 CPU tensors when numba is
             installed, else the vectorized torch code), ``"torch"`` or ``"numba"``, for
             :func:`~midas_loss.find_modes` and :func:`~midas_loss.cluster_modes`; where both

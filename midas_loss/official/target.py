@@ -64,7 +64,8 @@ def official_target(
         backend: ``"auto"`` (the compiled kernel for float32/float64 CPU tensors of one dtype
             when numba is installed, else the vectorized code), ``"torch"`` or ``"numba"``.
             Results do not depend on it.
-        check_values: Check that the volumes are finite and non-negative (one sync).
+        check_values: Check that the volumes are finite and non-negative (one sync; the
+            compiled CPU kernel tests them as it reads the volumes).
 
     Raises:
         ValueError: ``backend="numba"`` on inputs the kernel does not take (or without numba),
