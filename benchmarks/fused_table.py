@@ -11,7 +11,7 @@ runs in a fresh child process with ``OMP_NUM_THREADS`` and torch's thread count 
 the resident size follows the live memory). Columns:
 
 * ``ms``: best wall-clock time of ``--repeat`` calls after a warm-up call on a small crop (the
-  slow rows, release, torch and official: one call);
+  slow rows, release and torch: one call);
 * ``cpu ms``: the process CPU time of that call (all threads; less sensitive to other load on
   a shared machine);
 * ``extra MB``: how far the resident size rose during one call above the resident size just
@@ -87,7 +87,7 @@ def _child(kind: str, h: int, w: int, repeat: int, threads: int, release: str | 
     if not isinstance(out, torch.Tensor):
         out = torch.stack(list(out), 1) if isinstance(out, (list, tuple)) else torch.zeros(0)
     out_mb = out.numel() * out.element_size() / 2**20
-    for _ in range(repeat - 1 if kind in ("read", "fused", "max_modes8") else 0):
+    for _ in range(repeat - 1 if kind in ("read", "fused", "max_modes8", "official") else 0):
         t0, c0 = time.perf_counter(), time.process_time()
         fn()
         best, cpu = min(best, time.perf_counter() - t0), min(cpu, time.process_time() - c0)
@@ -127,7 +127,7 @@ def main() -> None:
         print(json.dumps(_child(*json.loads(args.child))))
         return
     print(f"{platform.platform()}, {_cpu()}, {os.cpu_count()} CPUs; threads={args.threads}")
-    print(f"D=192, 9 float32 members, B=1, best of {args.repeat} (release, torch, official: 1 call)")
+    print(f"D=192, 9 float32 members, B=1, best of {args.repeat} (release, torch: 1 call)")
     print(f"{'size':>9} | {'what':>14} | {'ms':>10} | {'cpu ms':>10} | {'extra MB':>9} | {'out MB':>7} | {'K':>3} | "
           f"{'x release':>9} | {'x read':>7} | {'x rel cpu':>9} | {'x rd cpu':>7}")
     for size in args.sizes:
