@@ -69,3 +69,19 @@ def test_check_values_false_skips_the_check(backend: str) -> None:
     disp = torch.full((2, 3, 40), 4.0)
     assert find_modes(v[0], check_values=False, backend=backend).shape[1] >= 1
     assert midas_target(v, disp, check_values=False, backend=backend).shape[1] >= 1
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_overflowing_sums_are_not_errors(backend: str) -> None:
+    # Finite float64 values whose sum overflows: the kernels' running sum flags them, the
+    # checks find nothing wrong, and the result stands (as the torch code's).
+    v = _volumes(torch.float64)
+    for m in v:
+        m[:, 3:5] = 1e308
+    disp = torch.full((2, 3, 40), 4.0)
+    assert torch.isinf(v[0].sum(1)).all()
+    got = find_modes(v[0], backend=backend)  # no error; NaN where the sums overflow
+    torch.testing.assert_close(got, find_modes(v[0], backend="torch"), rtol=0, atol=0, equal_nan=True)
+    assert count_modes(v[0], backend=backend).shape == (2, 3, 40)
+    for preset in ("paper", "official"):
+        midas_target(v, disp, preset=preset, backend=backend)
