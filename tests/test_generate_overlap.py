@@ -174,6 +174,33 @@ def test_in_flight_is_bounded_and_stage_times_add_up(tiny, tmp_path: Path) -> No
     same_files(tmp_path / "c", tmp_path / "d")
 
 
+def test_loader_workers_fork_before_the_target_workers_start(
+    tiny, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # The pool starts its workers from a background thread; a fork of this process meanwhile
+    # (the loader's workers) could copy a lock that thread holds (tempfile's, seen hanging a
+    # loader worker forever). So the loader's iteration, which forks, comes first.
+    root, lst, spec = tiny
+    events: list[str] = []
+    loader_iter, pool_init = torch.utils.data.DataLoader.__iter__, TargetPool.__init__
+
+    def record_iter(self, *a, **k):  # type: ignore[no-untyped-def]
+        events.append("loader")
+        return loader_iter(self, *a, **k)
+
+    def record_init(self, *a, **k):  # type: ignore[no-untyped-def]
+        events.append("pool")
+        pool_init(self, *a, **k)
+
+    monkeypatch.setattr(torch.utils.data.DataLoader, "__iter__", record_iter)
+    monkeypatch.setattr(TargetPool, "__init__", record_init)
+    s = generate_targets(
+        lst, tmp_path, spec, root=root, target_device="cpu", target_workers=1, workers=1, **QUIET
+    )
+    assert s.done == 6 and not s.failed
+    assert events == ["loader", "pool"]
+
+
 def test_failures_in_a_worker_are_reported_by_name(tiny, tmp_path: Path) -> None:
     root, lst, spec = tiny
     lines = lst.read_text().splitlines()[1:]

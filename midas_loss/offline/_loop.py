@@ -105,11 +105,19 @@ class TargetLoop:
         self._member_threads = self._threads if self.on_cpu else None
         self.images_left = 0  # after the first image, for "auto"
         if self.mode == "cpu":
-            self._start_cpu()
+            self._start_cpu(pool=False)  # the workers: in run, after the loader's
 
     # ---- choosing and starting
-    def _start_cpu(self) -> None:
-        """Build targets on the CPU from now on: in workers, or here when there are none."""
+    def _start_cpu(self, *, pool: bool = True) -> None:
+        """Build targets on the CPU from now on: in workers, or here when there are none.
+
+        ``pool=False`` checks that the target can go to workers without starting them: the pool
+        starts them from a background thread, and a process that forks while another thread
+        holds a lock (``tempfile``'s, the import lock, ...) leaves the child with that lock held
+        forever. The loader's worker processes are forked from this process when its iteration
+        begins, so :meth:`run` starts the pool after that. (``"auto"`` starts it after the first
+        image, when the loader's workers run already.)
+        """
         self.mode = "cpu"
         per_worker = worker_threads(self.cores, self.workers, self._member_threads)
         if self.workers == 0:
@@ -122,8 +130,9 @@ class TargetLoop:
                 f"target_device: 'cpu' with workers needs a target that pickles, got "
                 f"{type(self.target).__name__} ({type(e).__name__}: {e})"
             ) from e
-        inflight = self.max_in_flight or 2 * self.workers
-        self.pool = TargetPool(self.target, self.ws, self.workers, per_worker, inflight)
+        if pool:
+            inflight = self.max_in_flight or 2 * self.workers
+            self.pool = TargetPool(self.target, self.ws, self.workers, per_worker, inflight)
 
     def _choose(self, vols: list[Tensor], disp: Tensor, inference: float) -> Tensor:
         """``"auto"`` on the first image: time its target on the device (and on the CPU with
@@ -238,7 +247,10 @@ class TargetLoop:
         ok = False
         try:
             with ThreadPoolExecutor(max_workers=1) as self._writer:
-                for j, left, right, disp, err in loader:
+                batches = iter(loader)  # forks the loader's workers (see _start_cpu)
+                if self.mode == "cpu" and self.workers > 0 and self.pool is None:
+                    self._start_cpu()
+                for j, left, right, disp, err in batches:
                     if err is not None:
                         self._failed(paths[j], f"RuntimeError: {err}")
                     else:
