@@ -15,6 +15,8 @@ from collections.abc import Iterator
 
 import torch
 
+from ..core.schedule import device_schedule
+
 __all__ = [
     "CLUSTER_POINTS",
     "DME_CPU_ELEMENTS",
@@ -47,8 +49,9 @@ DME_DEVICE_ELEMENTS: int = 1 << 26
 
 
 def budget_for(device: torch.device, cpu: int, accelerator: int) -> int:
-    """``cpu`` elements on a CPU, ``accelerator`` elsewhere."""
-    return cpu if device.type == "cpu" else accelerator
+    """``cpu`` elements on a CPU, ``accelerator`` elsewhere and under ``MIDAS_SCHEDULE=device``
+    (:mod:`midas_loss.core.schedule`)."""
+    return accelerator if device_schedule(device) else cpu
 
 
 def rows_per_chunk(per_row: int, budget: int, height: int) -> int:

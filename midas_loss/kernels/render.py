@@ -19,6 +19,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
+from ..core.schedule import device_schedule
 from . import chunks
 
 __all__ = [
@@ -224,7 +225,7 @@ def for_chunks(
     other backends run in order. ``work`` must write disjoint outputs per chunk."""
     ranges = chunks.row_ranges(height, rows)
     nthreads = torch.get_num_threads()
-    workers = min(nthreads, len(ranges)) if device.type == "cpu" and openmp() else 1
+    workers = 1 if device_schedule(device) or not openmp() else min(nthreads, len(ranges))
     if workers <= 1:
         state = make_state()
         for r0, r1 in ranges:

@@ -23,6 +23,7 @@ chosen a kernel.
 from __future__ import annotations
 
 import importlib.util
+import os
 import threading
 from collections.abc import Callable
 from typing import Any, Literal
@@ -32,6 +33,7 @@ import torch
 from torch import Tensor
 
 from ..core.checks import check_choice
+from ..core.schedule import SCHEDULE_ENV, device_schedule
 
 __all__ = [
     "BACKENDS",
@@ -75,6 +77,8 @@ def numba_module() -> Any:
 def use_numba(backend: str, *tensors: Tensor) -> bool:
     """Whether a call with ``backend`` on ``tensors`` runs the compiled kernel.
 
+    Under the accelerator's schedule (any non-CPU tensor, or ``MIDAS_SCHEDULE=device``, see
+    :mod:`midas_loss.core.schedule`) ``"auto"`` gives the torch code and ``"numba"`` raises.
     ``"auto"``: numba is installed, every tensor is a float32/float64 CPU tensor, and none
     needs gradients (the kernels' outputs carry none; the torch code's do). ``"torch"``: never.
     ``"numba"``: always, or an error saying why it cannot.
@@ -82,6 +86,13 @@ def use_numba(backend: str, *tensors: Tensor) -> bool:
     check_choice("backend", backend, BACKENDS)
     if backend == "torch":
         return False
+    if backend == "auto" and any(device_schedule(t.device) for t in tensors):
+        return False
+    if backend == "numba" and any(t.device.type == "cpu" and device_schedule(t.device) for t in tensors):
+        raise ValueError(
+            f'backend: "numba" runs on the CPU schedule only, got {SCHEDULE_ENV}='
+            f'{os.environ.get(SCHEDULE_ENV, "")!r} (the accelerator\'s); use backend="torch" or "auto"'
+        )
     fits = all(t.device.type == "cpu" and t.dtype in KERNEL_DTYPES for t in tensors)
     if backend == "auto":
         grads = torch.is_grad_enabled() and any(t.requires_grad for t in tensors)
