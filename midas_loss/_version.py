@@ -1,3 +1,3 @@
 """Single source of the package version."""
 
-__version__ = "0.1.0.dev0"
+__version__ = "0.1.0.dev1"

@@ -28,8 +28,10 @@ installed, ``backend="auto"`` runs a compiled per-pixel kernel instead
 With ``min_pts <= 2`` (the paper's 2) every point with a neighbour is a core point, so the
 clusters are the runs of sorted points whose consecutive gaps are ``<= radius`` and no
 neighbourhood is counted. For larger ``min_pts`` the neighbourhood test is evaluated as
-``mu_j <= mu_i + radius`` on the sorted values. Either test can differ from scikit-learn's
-Euclidean distance only when ``|mu_j - mu_i|`` is within one rounding error of ``radius``.
+``mu_j <= mu_i + radius`` on the sorted values. Both tests run in float64: for float32 points
+a gap is then exact, and the consecutive-gap test is scikit-learn's distance bit for bit; the
+``min_pts > 2`` test can differ from it only when ``|mu_j - mu_i|`` is within one float64
+rounding error of ``radius``.
 """
 
 from __future__ import annotations
@@ -131,10 +133,10 @@ def cluster_modes(
 
     dt = torch.promote_types(pts.dtype, torch.float32)
     options = {
-        # A radius beyond the compute dtype's range would round to inf (and break the
-        # strict "gap > radius" test that opens the first cluster): any finite gap is within
-        # the largest finite value, so that is the same neighbourhood.
-        "radius": min(float(radius), float(torch.finfo(dt).max)),
+        # The neighbourhood tests run in float64. A radius of inf would break the strict
+        # "gap > radius" test that opens the first cluster: any finite gap is within the
+        # largest finite value, so that is the same neighbourhood.
+        "radius": min(float(radius), float(torch.finfo(torch.float64).max)),
         "min_pts": min_pts,
         "label_weight": label_weight,
         "label_scale": label_scale,
@@ -193,34 +195,38 @@ def _cluster_rows(
     s, perm = torch.sort(torch.where(valid, mu_all, inf), dim=-1, stable=True)
     valid = valid.gather(-1, perm)
     is_label = perm == n
+    # Neighbourhood tests in float64: a gap between float32 points is then exact, so one of
+    # exactly ``radius`` (integer mu of one-bin modes, 3 bins apart) is never rounded across.
+    g = s.to(torch.float64)
+    inf64 = inf.to(torch.float64)
 
     if min_pts <= 2:
         # Every point with a neighbour is a core point, so there are no border points and
         # clusters are the runs of sorted points with gaps <= radius: no neighbourhood counts.
-        gap_prev = s - torch.cat([torch.full_like(s[..., :1], -inf), s[..., :-1]], -1)
+        gap_prev = g - torch.cat([torch.full_like(g[..., :1], -inf64), g[..., :-1]], -1)
         if min_pts <= 1:
             core = valid
         else:
-            gap_next = torch.cat([s[..., 1:], torch.full_like(s[..., :1], inf)], -1) - s
+            gap_next = torch.cat([g[..., 1:], torch.full_like(g[..., :1], inf64)], -1) - g
             core = valid & ((gap_prev <= radius) | (gap_next <= radius))
         start = core & (gap_prev > radius)
         border = torch.zeros_like(core)
         singleton = valid & ~core & (is_label | (not drop_noise))
     else:
         # Neighbourhood sizes (valid points sort first, invalid ones sit at +inf).
-        upper = torch.searchsorted(s, s + radius, right=True)
-        lower = torch.searchsorted(s, s - radius, right=False)
+        upper = torch.searchsorted(g, g + radius, right=True)
+        lower = torch.searchsorted(g, g - radius, right=False)
         count = upper - lower
         core = valid & (count >= min_pts)
 
         # Clusters start at a core whose previous core lies more than radius below it.
-        prev_core = running_max(torch.where(core, s, -inf), -1)
-        prev_core = torch.cat([torch.full_like(s[..., :1], -inf), prev_core[..., :-1]], -1)
-        start = core & (s - prev_core > radius)
+        prev_core = running_max(torch.where(core, g, -inf64), -1)
+        prev_core = torch.cat([torch.full_like(g[..., :1], -inf64), prev_core[..., :-1]], -1)
+        start = core & (g - prev_core > radius)
 
-        next_core = running_min_reversed(torch.where(core, s, inf), -1)
-        near_left = valid & ~core & (s - prev_core <= radius)
-        near_right = valid & ~core & (next_core - s <= radius)
+        next_core = running_min_reversed(torch.where(core, g, inf64), -1)
+        near_left = valid & ~core & (g - prev_core <= radius)
+        near_right = valid & ~core & (next_core - g <= radius)
         border = near_left | near_right
         singleton = valid & ~core & ~border & (is_label | (not drop_noise))
     opens = start | singleton

@@ -30,8 +30,11 @@ ascending (bins 0 and D-1 lack that edge), and ``p[m] > eps``. Then, for ``sigma
 4. Two hills overlap in at most one bin, a strict valley ``v = R(c) = L(a)`` between peaks
    c < a; it belongs to whichever of the two is extracted first. Because every peak ranked
    before a kept peak is kept too, this is decided among the kept peaks alone.
-5. ``w``, ``mu`` and ``b`` of the interval follow from prefix sums of ``p`` and ``d * p``
-   (float64); ``b`` splits the interval at ``floor(mu)``.
+5. The kept intervals are disjoint, so ``w``, ``mu`` and ``b`` are direct float64 sums over
+   each interval's own bins (one scatter-add over all bins, see :func:`_interval_stats`),
+   relative to the mode's peak bin; ``b`` splits the interval at ``floor(mu)``. A one-bin
+   mode is exactly ``(p_m, m, 0)``: DBSCAN's ``|mu_i - mu_j| <= radius`` meets such integer
+   spacings all the time, so ``mu`` must not carry the rounding of a pixel-wide sum.
 
 The edge and peak tests are done in the input's dtype (as the loop on that array would); the
 sums in float64. Results match the loop to float64 rounding (tests compare with a plain numpy
@@ -140,34 +143,79 @@ def _chunk_modes(x: Tensor, eps: float, sigma: float, k: int | None) -> Tensor:
     lo = left.gather(1, idx).to(torch.int64)
     hi = right.gather(1, idx).to(torch.int64)
     del left, right
+    lo, hi = _claim_valleys(lo, hi, valid, d)
+    return _interval_stats(x, idx, lo, hi, valid).to(out_dtype)
 
-    # A valley shared with a peak extracted earlier belongs to that peak.
-    lost_lo = torch.zeros_like(valid)
-    lost_hi = torch.zeros_like(valid)
-    for j in range(1, k):
-        earlier = valid[:, :j]
-        lost_lo[:, j] = (earlier & (hi[:, :j] == lo[:, j : j + 1])).any(1)
-        lost_hi[:, j] = (earlier & (lo[:, :j] == hi[:, j : j + 1])).any(1)
-    lo = lo + lost_lo.to(torch.int64)
-    hi = hi - lost_hi.to(torch.int64)
 
-    # Interval sums from prefix sums S[i] = sum_{d < i}.
-    s0, s1 = _prefix_sums(x)
-    w0 = s0.gather(1, hi + 1) - s0.gather(1, lo)
-    w1 = s1.gather(1, hi + 1) - s1.gather(1, lo)
-    # Prefix sums lose mass below ~1e-16 of the pixel's total; such a mode (possible only with
-    # eps ~ 0) falls back to its peak bin rather than 0 / 0.
-    has_mass = valid & (w0 > 0)
-    w0 = w0.clamp_min(0.0)
-    safe_w = torch.where(has_mass, w0, torch.ones_like(w0))
-    mu = torch.where(has_mass, w1 / safe_w, idx.to(torch.float64))
-    split = torch.minimum(torch.maximum(mu.floor().to(torch.int64), lo - 1), hi) + 1
-    l0 = s0.gather(1, split) - s0.gather(1, lo)
-    l1 = s1.gather(1, split) - s1.gather(1, lo)
-    spread = (mu * l0 - l1) + ((w1 - l1) - mu * (w0 - l0))
+def _claim_valleys(lo: Tensor, hi: Tensor, valid: Tensor, d: int) -> tuple[Tensor, Tensor]:
+    """Hill ends (B, k, h, W) with each shared valley given to the peak extracted first.
+
+    Among peaks, hill ends are unique (a peak cannot lie inside another peak's ascending or
+    descending run), so a map from bin to the rank of the kept hill ending there, built by one
+    scatter, finds for every hill the neighbour that shares its end and whether it ranks earlier.
+    """
+    b, k, h, w = lo.shape
+    rank = torch.arange(k, device=lo.device).view(1, k, 1, 1).expand(b, k, h, w)
+    dump = torch.full_like(lo, d)  # bin d: where unused slots write (never read back)
+    late = torch.full_like(lo, k)
+    ends = torch.full((2, b, d + 1, h, w), k, dtype=torch.int64, device=lo.device)
+    ends[0].scatter_(1, torch.where(valid, hi, dump), torch.where(valid, rank, late))  # rank by right end
+    ends[1].scatter_(1, torch.where(valid, lo, dump), torch.where(valid, rank, late))  # rank by left end
+    lost_lo = valid & (ends[0].gather(1, lo) < rank)
+    lost_hi = valid & (ends[1].gather(1, hi) < rank)
+    return lo + lost_lo.to(torch.int64), hi - lost_hi.to(torch.int64)
+
+
+def _interval_stats(x: Tensor, idx: Tensor, lo: Tensor, hi: Tensor, valid: Tensor) -> Tensor:
+    """(w, mu, b) of each kept mode from direct float64 sums over its own interval.
+
+    The intervals ``[lo, hi]`` of a pixel's kept modes are disjoint, so every bin has at most
+    one owner: the mode whose interval starts at the last interval start at or before it (a
+    running maximum), if the bin is not past that mode's end. One ``scatter_add`` per pass then
+    sums each mode's bins, on the CPU in bin order (as a loop from ``lo`` to ``hi`` would).
+    Sums run relative to the mode's peak bin ``m``: ``w = sum p``, ``w1 = sum (d - m) p``,
+    ``mu = m + w1 / w``; a second pass splits the interval at ``m + floor(w1 / w)`` for
+    ``b = sum p |d - mu| / w``. A one-bin mode is thus exactly ``(p_m, m, 0)``, and every sum
+    is rounded relative to its own interval's mass, not the pixel's.
+
+    Shape:
+        - x: (B, D, h, W)
+        - idx, lo, hi, valid: (B, k, h, W) (peak bins, interval ends, slot in use)
+        - output: (B, k, 3, h, W) float64, unused slots (0, 0, 1)
+    """
+    b, d, h, w = x.shape
+    k = idx.shape[1]
+    dev = x.device
+    rank = torch.arange(k, device=dev).view(1, k, 1, 1)
+    bins = torch.arange(d, device=dev).view(1, d, 1, 1)
+    # Owner of each bin: interval starts encoded as bin * (k + 1) + rank, carried right.
+    starts = torch.full((b, d + 1, h, w), -1, dtype=torch.int64, device=dev)
+    starts.scatter_(1, torch.where(valid, lo, d), torch.where(valid, lo * (k + 1) + rank, -1))
+    code = running_max(starts[:, :d], 1)
+    owner = torch.remainder(code.clamp_min(0), k + 1)
+    inside = (code >= 0) & (bins <= hi.gather(1, owner))
+    slot = torch.where(inside, owner, k)  # slot k collects the bins no mode owns
+    p = x.to(torch.float64)
+    off = (bins - idx.gather(1, owner)).to(torch.float64)  # d - m of the owner's peak
+    sums = torch.stack([p, off * p], 2)  # (B, D, 2, h, W)
+
+    acc = sums.new_zeros(b, k + 1, 2, h, w)
+    acc.scatter_add_(1, slot.unsqueeze(2).expand_as(sums), sums)
+    w0, w1 = acc[:, :k, 0], acc[:, :k, 1]
+    safe_w = torch.where(valid, w0, 1.0)  # w >= p_m > eps >= 0 for every kept mode
+    mu_r = w1 / safe_w
+    mu = idx.to(torch.float64) + mu_r
+    # Bins with d - m <= floor(mu - m) go left (slot), the others right (slot + k + 1): split
+    # relative to the peak, so a mu that rounds onto a bin from below still puts that bin right.
+    split = mu_r.floor().to(torch.int64).gather(1, owner)
+    side = torch.where(inside & (off > split), slot + (k + 1), slot)
+    acc = sums.new_zeros(b, 2 * (k + 1), 2, h, w)
+    acc.scatter_add_(1, side.unsqueeze(2).expand_as(sums), sums)
+    l0, l1 = acc[:, :k, 0], acc[:, :k, 1]
+    r0, r1 = acc[:, k + 1 : 2 * k + 1, 0], acc[:, k + 1 : 2 * k + 1, 1]
+    spread = (mu_r * l0 - l1) + (r1 - mu_r * r0)
     scale = (spread / safe_w).clamp_min(0.0)
-
-    params = torch.stack(
+    return torch.stack(
         [
             torch.where(valid, w0, EMPTY_SLOT[0]),
             torch.where(valid, mu, EMPTY_SLOT[1]),
@@ -175,29 +223,6 @@ def _chunk_modes(x: Tensor, eps: float, sigma: float, k: int | None) -> Tensor:
         ],
         dim=2,
     )
-    return params.to(out_dtype)
-
-
-def _prefix_sums(x: Tensor) -> tuple[Tensor, Tensor]:
-    """Float64 prefix sums S0[i] = sum_{d < i} p_d and S1[i] = sum_{d < i} d * p_d.
-
-    Shape:
-        - x: (B, D, h, W)
-        - output: two (B, D + 1, h, W) float64 tensors
-    """
-    b, d, h, w = x.shape
-    s = x.new_empty((2, b, d + 1, h, w), dtype=torch.float64)
-    s[:, :, 0] = 0
-    s[0, :, 1:] = x
-    torch.mul(s[0, :, 1:], torch.arange(d, device=x.device, dtype=torch.float64).view(1, d, 1, 1), out=s[1, :, 1:])
-    if x.device.type == "cpu":
-        # ATen's CPU cumsum along a middle dimension is slower than adding the (h, W) planes
-        # one bin at a time (a loop over the shape, not over data).
-        for i in range(2, d + 1):
-            s[:, :, i] += s[:, :, i - 1]
-    else:
-        torch.cumsum(s, 2, out=s)
-    return s[0], s[1]
 
 
 def _check_thresholds(eps: float, sigma: float) -> None:

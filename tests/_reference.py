@@ -32,7 +32,6 @@ def _algorithm1(data: bytes, dtype: str, eps: float, sigma: float) -> tuple[tupl
 
 def _algorithm1_loop(p: np.ndarray, eps: float, sigma: float, sub) -> list[tuple[float, float, float]]:
     p = np.array(p, copy=True)
-    d_all = np.arange(p.shape[0], dtype=np.float64)
     modes = []
     while p.max() > eps:
         m = int(np.argmax(p))
@@ -41,14 +40,26 @@ def _algorithm1_loop(p: np.ndarray, eps: float, sigma: float, sub) -> list[tuple
             left -= 1
         while right + 1 <= p.shape[0] - 1 and sub(p[right], p[right + 1]) > sigma:
             right += 1
-        seg = p[left : right + 1].astype(np.float64)
-        d = d_all[left : right + 1]
-        w = seg.sum()
-        mu = float((seg / w * d).sum())
-        b = float((seg / w * np.abs(d - mu)).sum())
-        modes.append((float(w), mu, b))
+        modes.append(interval_stats(p[left : right + 1], left))
         p[left : right + 1] = 0
     return modes
+
+
+def interval_stats(seg: np.ndarray, first: int) -> tuple[float, float, float]:
+    """The paper's (w, mu, b) of the bins ``seg`` starting at bin ``first``, in exact rational
+    arithmetic, each rounded once to float64: w = sum p, mu = sum p d / w,
+    b = sum p |d - mu| / w.
+
+    Every value is an integer multiple of a common power of two, so the sums are Python
+    integers and each result is one correctly rounded integer division.
+    """
+    ratios = [float(v).as_integer_ratio() for v in seg]
+    scale = max(den for _, den in ratios)  # powers of two
+    num = [n * (scale // den) for n, den in ratios]  # p_i = num_i / scale, exactly
+    w = sum(num)
+    a = sum(n * (first + i) for i, n in enumerate(num))  # mu = a / w
+    spread = sum(n * abs((first + i) * w - a) for i, n in enumerate(num))  # b = spread / w**2
+    return w / scale, a / w, spread / (w * w)
 
 
 def find_modes_reference(vol: np.ndarray, eps: float = 1e-3, sigma: float = 1e-3, max_modes=None, sub=None):
@@ -66,15 +77,6 @@ def find_modes_reference(vol: np.ndarray, eps: float = 1e-3, sigma: float = 1e-3
         for i, (w, mu, s) in enumerate(modes[:k]):
             out[b, i, :, y, x] = (w, mu, s)
     return out
-
-
-def gap_at_radius(mus: list[float], radius: float, tol: float = 1e-6) -> bool:
-    """Whether two of the points ``mus`` lie ``radius`` apart up to ``tol``: whether they are
-    neighbours is then decided by the last bits of their mu, which the implementations
-    compute in different orders (a one-bin mode's mu is ``p * d / p`` here, a difference of
-    prefix sums in the torch code), so the references cannot say which clustering is right."""
-    s = sorted(mus)
-    return any(abs(abs(b - a) - radius) <= tol for i, a in enumerate(s) for b in s[i + 1 :])
 
 
 def cluster_reference(

@@ -25,6 +25,7 @@ from midas_loss.adapters.keys import (
 )
 from midas_loss.adapters.patching import main
 from midas_loss.io import CacheFileError, save_target, write_filelist
+from midas_loss.io.algorithm import TARGET_ALGORITHM
 from midas_loss.offline.stages import WriteSettings, write_target
 
 H, W = 6, 8
@@ -45,8 +46,8 @@ SAMPLES = [
 
 
 def _write(cache: Path, rel: str, value: float, *, bins: int = 192, preset: str = "paper") -> Path:
-    ws = WriteSettings(
-        settings={"preset": preset}, dtype="float32", compresslevel=1, pad_to=32, members=["M"],
+    ws = WriteSettings(  # the algorithm version generate records (io.algorithm)
+        settings={"preset": preset, "target_algorithm": TARGET_ALGORITHM[preset]}, dtype="float32", compresslevel=1, pad_to=32, members=["M"],
         slots=None, label_weight=None, label_scale=None,
     )
     params = torch.zeros(2, 3, H, W)

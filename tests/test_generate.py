@@ -244,6 +244,7 @@ def test_cli_run_matches_direct_midas_target(data, tmp_path: Path, capsys) -> No
         assert meta["num_bins"] == NUM_BINS and meta["image_size"] == [20, 27]
         assert meta["padded_size"] == [32, 32] and meta["settings"]["pad_to"] == 32
         assert meta["settings"]["hparams"] == target.hparams
+        assert meta["settings"]["target_algorithm"] == 2  # the paper preset's, see io/algorithm.py
         assert meta["members"] == ["ConvMember", "ConvMember", "CoordMember", "CoordMember"]
         assert meta["source"]["disparity"] == dp and meta["format_version"] == 1
 
@@ -353,7 +354,7 @@ def test_dry_run_limit_settings_mismatch_and_overwrite(data, tmp_path: Path) -> 
         assert s.mode_histogram[0] == 0
         assert 0 <= s.label_only_pixels <= s.valid_pixels
         other = {"root": root, "progress": False, "log": lambda m: None, "target": {"radius": 2.0}}
-        with pytest.raises(ValueError, match=r"other settings.*differs in hparams"):
+        with pytest.raises(ValueError, match=r"other settings.*2 such as .*: differ in hparams"):
             generate_targets(lst, out, spec, **other)
         s = generate_targets(lst, out, spec, **other, limit=2, overwrite=True)
     assert s.done == 2

@@ -10,7 +10,7 @@ import pytest
 import torch
 from _backends import BACKENDS
 from _official_reference import ref_cluster, ref_split
-from _reference import algorithm1, cluster_reference, gap_at_radius
+from _reference import algorithm1, cluster_reference
 
 from midas_loss import MidasTarget, midas_target
 
@@ -53,17 +53,11 @@ def test_paper_preset_matches_reference_pipeline(max_modes, backend: str) -> Non
     assert "backend" not in target.hparams  # the cache metadata does not depend on it
     out = target(members, disp)
     ref = reference_target(members, disp, max_modes)
-    compared = 0
-    for (b, y, x), clusters in ref.items():
-        mus = [p[1] for m in members for p in algorithm1(m[b, :, y, x].numpy())[:max_modes]]
-        if gap_at_radius([*mus, float(disp[b, y, x])], 3.0):
-            continue  # neighbours or not by rounding: see gap_at_radius
-        compared += 1
+    for (b, y, x), clusters in ref.items():  # every pixel (tests/test_exact_reference.py: at scale)
         got = out[b, :, :, y, x].numpy()
         if clusters:
             np.testing.assert_allclose(got[: len(clusters)], np.array(clusters), atol=1e-9)
         assert (got[len(clusters) :, 0] == 0).all()
-    assert compared >= 0.75 * len(ref)
 
 
 def test_function_and_module_agree_and_stacked_input() -> None:

@@ -119,18 +119,21 @@ def test_noisy_volumes_many_modes_and_clusters(
 
 
 def _cancelling_volume(d: int = 24, h: int = 3, w: int = 16) -> torch.Tensor:
-    """Float64 (1, D, H, W): a peak at every odd bin and a huge bin 1, on which the float64
-    prefix sums cancel, so that the small modes' mu are far off and often out of bin order."""
+    """Float64 (1, D, H, W): a peak at every odd bin and a huge bin 1. Pixel-wide float64
+    prefix sums (before 0.1.0.dev1) cancelled here, and the small modes' mu came out far off
+    their bins and often out of bin order; direct interval sums keep each mu in its interval."""
     x = RNG.uniform(1, 100, (1, d, h, w))
     x[:, 1] = 1e17
     x[:, ::2] *= 0.01
     return torch.from_numpy(x)
 
 
-def test_bin_order_only_where_mu_increases() -> None:
+def test_bin_order_where_mu_increases() -> None:
     # With min_pts <= 2 the fused kernel may take a member's modes in bin order (the
     # clustering sorts them by mu, and distinct mu sort alike from either order); it does so
-    # only where their mu increases strictly in bin order, and ranks them otherwise.
+    # only where their mu increases strictly in bin order, and ranks them otherwise. With
+    # direct interval sums every mu lies in its own interval, and the intervals are disjoint,
+    # so bin order is always increasing, even where pixel-wide sums cancelled.
     from midas_loss.kernels.modes_numba import (
         _DE_BRUIJN_TABLE,
         _block_modes,
@@ -150,14 +153,21 @@ def test_bin_order_only_where_mu_increases() -> None:
         for j in range(w):
             n = int(kept[j])
             mine, theirs = res[:n, :, j], ranked[0, :n, :, y, j].numpy()
-            increasing = bool(np.all(np.diff(np.sort(theirs[:, 1])) > 0))
-            in_bin_order = increasing and bool(np.all(np.diff(mine[:, 1]) > 0))
+            in_bin_order = bool(np.all(np.diff(mine[:, 1]) > 0))
             seen[in_bin_order] += 1
-            # The same modes; in extraction order exactly where bin order is not increasing.
+            # The same modes, in bin order: each mu within its own hill.
             assert sorted(map(tuple, mine)) == sorted(map(tuple, theirs))
-            if not in_bin_order:
-                np.testing.assert_array_equal(mine, theirs)
-    assert seen[True] and seen[False]  # both cases occur
+            peaks = np.flatnonzero(_peaks_of(x[0, :, y, j]))
+            assert np.all(np.floor(mine[:, 1]) >= np.concatenate([[0], peaks[:-1] + 1]))
+            assert np.all(mine[:, 1] <= np.concatenate([peaks[1:] - 1, [d - 1]]))
+    assert seen == {True: h * w, False: 0}
+
+
+def _peaks_of(p: np.ndarray) -> np.ndarray:
+    """Peak flags of one pixel with eps = sigma = 0 (strictly above both neighbours here)."""
+    left = np.concatenate([[-np.inf], p[:-1]])
+    right = np.concatenate([p[1:], [-np.inf]])
+    return (p > 0) & (p >= left) & (p >= right)
 
 
 @pytest.mark.parametrize("seed", [2, 3, 9])

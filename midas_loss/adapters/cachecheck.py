@@ -5,10 +5,12 @@
 (:func:`~midas_loss.io.read_metadata`: the zip directory and the small ``meta`` entry; the targets
 are not decoded). A run is refused when a training sample has no file, when files were generated
 for another number of disparity bins than ``--maxdisp``, or with another preset than ``--preset``,
-or cannot be read. Files without metadata (the authors' release) cannot be checked; the report
-says how many there are. The patched ``main.py`` runs it at start-up with ``--loss midas``;
-``python -m midas_loss.adapters check NAME PATH --midas-cache DIR`` runs it alone, on the training
-samples the repository's own loader lists (:func:`training_disparities`).
+or by another version of their preset's target algorithm than this package's
+(:func:`~midas_loss.io.algorithm.algorithm_problem`), or cannot be read. Files without metadata
+(the authors' release) cannot be checked; the report says how many there are. The patched
+``main.py`` runs it at start-up with ``--loss midas``; ``python -m midas_loss.adapters check
+NAME PATH --midas-cache DIR`` runs it alone, on the training samples the repository's own loader
+lists (:func:`training_disparities`).
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
+from ..io.algorithm import algorithm_problem
 from ..io.cache import CacheFileError, read_metadata
 from ..io.filelist import read_filelist
 from .keys import AmbiguousTargetError, cache_index, find_target
@@ -49,6 +52,8 @@ class CacheReport:
         no_metadata: Files without metadata (not checked).
         maxdisp: The run's ``--maxdisp``.
         preset: The run's ``--preset``.
+        stale: Why files were built by another target algorithm than this package's (see
+            :func:`~midas_loss.io.algorithm.algorithm_problem`) -> those files.
     """
 
     cache: str
@@ -61,6 +66,7 @@ class CacheReport:
     no_metadata: tuple[str, ...]
     maxdisp: int
     preset: str
+    stale: dict[str, tuple[str, ...]] = dataclasses.field(default_factory=dict)
 
     def problems(self) -> list[str]:
         """One line per reason to refuse the run (empty when the cache fits)."""
@@ -89,6 +95,12 @@ class CacheReport:
                     f"--preset: expected {preset!r}, the preset of the cached targets "
                     f"({len(files)} file(s), e.g. {files[0]}), got --preset {self.preset}"
                 )
+        for why, files in sorted(self.stale.items()):
+            out.append(
+                f"--midas-cache: expected targets of this midas-loss's target algorithm, but "
+                f"{len(files)} cache file(s) were {why} (e.g. {_some(files)}); regenerate them: "
+                f"midas-loss generate --list LIST --root DATAPATH --out {self.cache} --overwrite"
+            )
         return out
 
     def lines(self) -> list[str]:
@@ -158,6 +170,7 @@ def check_cache(
             missing.append(d)
     bins: dict[int, list[str]] = {}
     presets: dict[str, list[str]] = {}
+    stale: dict[str, list[str]] = {}
     bare: list[str] = []
     with ThreadPoolExecutor(max_workers=max(1, threads)) as pool:
         for path, meta in pool.map(_metadata, files):
@@ -169,11 +182,14 @@ def check_cache(
                 bins.setdefault(int(meta["num_bins"]), []).append(path)
                 settings = meta.get("settings") or {}
                 presets.setdefault(str(settings.get("preset")), []).append(path)
+                why = algorithm_problem(meta)
+                if why is not None:
+                    stale.setdefault(why, []).append(path)
     return CacheReport(
         cache=folder, samples=len(disparities), files=index.count, missing=tuple(missing),
         unreadable=tuple(unreadable), bins={k: tuple(v) for k, v in bins.items()},
         presets={k: tuple(v) for k, v in presets.items()}, no_metadata=tuple(bare),
-        maxdisp=int(maxdisp), preset=preset,
+        maxdisp=int(maxdisp), preset=preset, stale={k: tuple(v) for k, v in stale.items()},
     )
 
 

@@ -19,7 +19,7 @@ import os
 
 import torch
 
-__all__ = ["SCHEDULE_ENV", "SCHEDULES", "device_schedule", "schedule_setting"]
+__all__ = ["SCHEDULES", "SCHEDULE_ENV", "device_schedule", "schedule_setting"]
 
 #: The environment variable that selects the schedule.
 SCHEDULE_ENV = "MIDAS_SCHEDULE"

@@ -69,6 +69,13 @@ def _sort_points(mu, bucket, n, start, n_buckets, s, sp):  # pragma: no cover - 
         sp[j] = vi
 
 
+@njit(inline="always")
+def _gap(a, b):  # pragma: no cover - compiled
+    """``b - a`` in float64: exact for float32 points (and the torch code's float64 gaps), so
+    that a gap of exactly ``radius`` is never rounded across it."""
+    return np.float64(b) - np.float64(a)
+
+
 @njit()
 def _chain_clusters(s, sp, n, radius, min_pts, drop_noise, gw, gb, cnt, tw, tmu, tb):  # pragma: no cover
     """``min_pts <= 2``: clusters are the runs of sorted points with gaps <= radius (every
@@ -82,9 +89,9 @@ def _chain_clusters(s, sp, n, radius, min_pts, drop_noise, gw, gb, cnt, tw, tmu,
     acc_mu = acc_w
     acc_b = acc_w
     for i in range(n):
-        joins = i > 0 and s[i] - s[i - 1] <= radius
+        joins = i > 0 and _gap(s[i - 1], s[i]) <= radius
         pos = sp[i]
-        if min_pts <= 1 or joins or (i + 1 < n and s[i + 1] - s[i] <= radius):
+        if min_pts <= 1 or joins or (i + 1 < n and _gap(s[i], s[i + 1]) <= radius):
             opens = not joins  # a core point more than radius above the previous point
         elif pos == n - 1 or not drop_noise:
             opens = True  # the label point or kept noise: a cluster of its own
@@ -123,16 +130,16 @@ def _dbscan_clusters(
     """``min_pts > 2``: DBSCAN with border points on the sorted points, following the torch
     code's tests step by step; returns what :func:`_chain_clusters` returns. ``kind``, ``cid``,
     ``right``, ``has_left``, ``seed`` are scratch."""
-    # Core points: at least min_pts points within [s - radius, s + radius] (both ends rounded
-    # in the compute dtype, as the torch code's searchsorted does).
+    # Core points: at least min_pts points within [s - radius, s + radius] (both ends in
+    # float64, as the torch code's searchsorted has them).
     lo = 0
     hi = 0
     for i in range(n):
-        low = s[i] - radius
-        high = s[i] + radius
-        while s[lo] < low:
+        low = np.float64(s[i]) - radius
+        high = np.float64(s[i]) + radius
+        while np.float64(s[lo]) < low:
             lo += 1
-        while hi < n and s[hi] <= high:
+        while hi < n and np.float64(s[hi]) <= high:
             hi += 1
         kind[i] = 1 if hi - lo >= min_pts else 0  # 0 noise, 1 core, 2 border, 3 singleton
     # Clusters of the cores: a cluster starts at a core more than radius above the previous
@@ -142,7 +149,7 @@ def _dbscan_clusters(
     prev = s[0]
     for i in range(n):
         if kind[i] == 1:
-            if not have_prev or s[i] - prev > radius:
+            if not have_prev or _gap(prev, s[i]) > radius:
                 seed[nc] = sp[i]
                 nc += 1
             elif sp[i] < seed[nc - 1]:
@@ -151,7 +158,7 @@ def _dbscan_clusters(
             have_prev = True
             prev = s[i]
         else:
-            has_left[i] = have_prev and s[i] - prev <= radius
+            has_left[i] = have_prev and _gap(prev, s[i]) <= radius
             cid[i] = nc - 1
             right[i] = -1
     # Non-core points within reach of the next core on the right.
@@ -163,7 +170,7 @@ def _dbscan_clusters(
             have_next = True
             nxt = s[i]
             nxt_id = cid[i]
-        elif have_next and nxt - s[i] <= radius:
+        elif have_next and _gap(s[i], nxt) <= radius:
             right[i] = nxt_id
     # Border points join the reachable cluster whose first core in point order comes first
     # (scikit-learn's expansion order); singletons open clusters and shift the later ones.
@@ -359,7 +366,7 @@ def cluster_numba(
     counts = np.zeros((b_, h, w), dtype=np.int64)
     out = torch.empty(b_, slots, 3, h, w, dtype=dt)
     scalars = (
-        scalar(num_bins, dt), scalar(radius, dt), int(min_pts), scalar(label_weight, dt), scalar(label_scale, dt),
+        scalar(num_bins, dt), np.float64(radius), int(min_pts), scalar(label_weight, dt), scalar(label_scale, dt),
         bool(drop_noise),
     )
     run(_cluster_kernel, b_ * h, pts_a, label_a, *scalars, -1, as_array(out), counts)

@@ -22,7 +22,6 @@ from __future__ import annotations
 from collections import Counter
 from typing import Any
 
-import torch
 from torch.utils._python_dispatch import TorchDispatchMode
 
 __all__ = ["SYNC_OPS", "OpCounter"]

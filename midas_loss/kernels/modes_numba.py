@@ -9,16 +9,16 @@ the proof that it equals the paper's loop), for blocks of :data:`BLOCK` pixels o
    it stops (the start of the ascending run ending there), where a right walk stops (the end
    of the descending run starting there), and whether it is a peak (``p > eps``, left edge not
    descending, right edge not ascending; kept as sets of 32-bit words);
-3. float64 prefix sums of ``p`` and ``d * p``, vectorized across the block;
+3. the value rule's float64 sum of each pixel, vectorized across the block;
 4. per pixel, list its peaks (the set bits) with their hills ``[L, R]``; a strict valley shared by two
    neighbouring hills goes to the peak extracted first (the higher one; on a tie the left one,
    as ``argmax`` returns the first maximum); order the peaks by value, descending, ties to the
-   smaller bin (a stable sort; the fused target may skip it, see :func:`_block_modes`), and compute ``w``, ``mu`` and ``b`` of the first K intervals from
-   the prefix sums with the torch code's formulas (``b`` splits the interval at ``floor(mu)``).
+   smaller bin (a stable sort; the fused target may skip it, see :func:`_block_modes`), and compute ``w``, ``mu`` and ``b`` of the first K intervals by direct sums over each
+   interval with the torch code's formulas (``b`` splits the interval at ``floor(mu)``).
 
 The edge and peak tests run in the input's dtype (``eps`` and ``sigma`` are cast to it, as
 torch casts a Python scalar), so the peaks and hills are bit-for-bit those of the torch code
-and the loop; the prefix sums are added, and the interval formulas evaluated, in the torch
+and the loop; the interval sums are added, and the formulas evaluated, in the torch
 code's order, so on CPU the modes are the torch code's bit for bit too. Parallel over the B * H image rows. Steps 1-4 of one block are
 :func:`_block_modes`, shared with the fused target kernel (:mod:`.target_numba`).
 """
@@ -123,19 +123,51 @@ def _modes_scratch(nd, block, like):  # pragma: no cover - compiled
     right walks stop), ``bits`` ((D + 31) // 32, block) uint32, ``start`` (block,) int32,
     ``pre`` (2, D + 1, block) float64 (prefix sums), ``ints`` (5, D) int32 (a pixel's hills
     ``lo`` / ``hi``, the extraction ``order``, sort scratch, peak bins), ``key`` (D,) and
-    ``low`` (block,) (the value rule's running minimum) and ``acc`` (2, block) float64 (the
-    running prefix sums)."""
+    ``low`` (block,) (the value rule's running minimum) and ``acc`` (block,) float64 (its
+    sum)."""
     return (
         np.empty((nd + 2, block), like.dtype),
         np.empty((2, nd, block), np.int32),
         np.empty(((nd + 31) // 32, block), np.uint32),
         np.empty(block, np.int32),
-        np.empty((2, nd + 1, block), np.float64),
         np.empty((5, nd), np.int32),
         np.empty(nd, like.dtype),
         np.empty(block, like.dtype),
-        np.empty((2, block), np.float64),
+        np.empty(block, np.float64),
     )
+
+
+@njit(inline="always")
+def _interval_stats(buf, j, a, e, m, res, s):  # pragma: no cover - compiled
+    """(w, mu, b) of the mode with peak ``m`` and interval ``[a, e]`` of pixel ``j`` of ``buf``
+    (bins at rows 1 .. D) into ``res[s, :, j]``: the torch code's direct float64 sums over the
+    interval in bin order, relative to the peak (:func:`midas_loss.modes._interval_stats`), so
+    the same bits; a one-bin mode is exactly ``(p_m, m, 0)``."""
+    w = 0.0
+    w1 = 0.0
+    for d in range(a, e + 1):
+        v = np.float64(buf[d + 1, j])
+        w += v
+        w1 += np.float64(d - m) * v
+    mu_r = w1 / w  # w >= p_m > eps >= 0
+    mu = np.float64(m) + mu_r
+    split = np.int64(np.floor(mu_r))  # relative to the peak, as the torch code
+    l0 = 0.0
+    l1 = 0.0
+    r0 = 0.0
+    r1 = 0.0
+    for d in range(a, e + 1):
+        v = np.float64(buf[d + 1, j])
+        if d - m <= split:
+            l0 += v
+            l1 += np.float64(d - m) * v
+        else:
+            r0 += v
+            r1 += np.float64(d - m) * v
+    spread = (mu_r * l0 - l1) + (r1 - mu_r * r0)
+    res[s, 0, j] = w
+    res[s, 1, j] = mu
+    res[s, 2, j] = max(spread / w, 0.0)
 
 
 @njit(inline="always")
@@ -149,7 +181,7 @@ def _block_modes(x, b, h, w0, cols, nj, eps, sigma, k, any_order, scratch, res, 
     their sums are tested). ``scratch``: from
     :func:`_modes_scratch`; ``res`` (>= k, 3, block), ``kept`` (block,).
     """
-    buf, maps, bits, start, pre, ints, key, low, acc = scratch
+    buf, maps, bits, start, ints, key, low, acc = scratch
     lmap = maps[0]
     rmap = maps[1]
     lo = ints[0]
@@ -210,38 +242,16 @@ def _block_modes(x, b, h, w0, cols, nj, eps, sigma, k, any_order, scratch, res, 
         for j in range(nj):
             r = rmap[m + 1, j]
             rmap[m, j] = r if buf[m + 1, j] - buf[m + 2, j] > sigma else m
-    # 3. Float64 prefix sums S0[i] = sum_{d < i} p_d, S1[i] = sum_{d < i} d * p_d, vectorized
-    #    over the block, added in the order of the torch code's (`modes._prefix_sums`). S0[D]
-    #    is the value rule's sum (its minimum is taken in step 1).
-    #    The running sums live in ``acc``: read back from ``pre``, row m + 1 from row m, the
-    #    compiler's overlap test of the two rows (hoisted over all m) fails, and the loop ran
-    #    unvectorized.
-    a0 = acc[0]
-    a1 = acc[1]
+    # 3. The value rule's float64 sum of each pixel (its minimum is taken in step 1).
     for j in range(nj):
-        v = np.float64(buf[1, j])
-        pre[0, 0, j] = 0.0
-        pre[1, 0, j] = 0.0
-        a0[j] = v
-        a1[j] = v * 0.0
-        pre[0, 1, j] = a0[j]
-        pre[1, 1, j] = a1[j]
-    for m in range(1, nd):
-        dm = np.float64(m)
+        acc[j] = 0.0
+    for m in range(nd):
         src = buf[m + 1]
-        d0 = pre[0, m + 1]
-        d1 = pre[1, m + 1]
         for j in range(nj):
-            v = np.float64(src[j])
-            s0 = a0[j] + v
-            s1 = a1[j] + v * dm
-            a0[j] = s0
-            a1[j] = s1
-            d0[j] = s0
-            d1[j] = s1
+            acc[j] += np.float64(src[j])
     ok = True
     for j in range(nj):
-        ok &= _pixel_ok(low[j], pre[0, nd, j])
+        ok &= _pixel_ok(low[j], acc[j])
     # 4. Per pixel: its peaks in bin order (set bits, lowest first), shared valleys,
     #    extraction order, interval sums.
     for j in range(nj):
@@ -267,7 +277,8 @@ def _block_modes(x, b, h, w0, cols, nj, eps, sigma, k, any_order, scratch, res, 
         # The extraction order: by value descending, ties to the smaller bin. With
         # ``any_order``, a pixel that keeps all its modes writes them in bin order instead,
         # if their mu (rounded to ``res``'s dtype) is strictly increasing in that order; it
-        # almost always is, the hills being disjoint, and is checked (else ranked after all).
+        # always is (every mu lies in its own interval, and the intervals are disjoint); the
+        # check guards that argument against rounding (else ranked after all).
         nk = min(n, k)
         ranked = not (any_order and n <= k)
         while True:
@@ -276,23 +287,9 @@ def _block_modes(x, b, h, w0, cols, nj, eps, sigma, k, any_order, scratch, res, 
             else:
                 for i in range(n):
                     order[i] = i
-            for s in range(nk):  # the torch code's interval formulas, operation for operation
+            for s in range(nk):
                 i = order[s]
-                a = lo[i]
-                c = hi[i] + 1
-                w = pre[0, c, j] - pre[0, a, j]
-                w1 = pre[1, c, j] - pre[1, a, j]
-                has_mass = w > 0.0  # prefix sums lose mass below ~1e-16 of the pixel's total
-                w = max(w, 0.0)
-                safe = w if has_mass else 1.0
-                mu = w1 / safe if has_mass else np.float64(pk[i])
-                split = min(max(np.int64(np.floor(mu)), a - 1), c - 1) + 1
-                l0 = pre[0, split, j] - pre[0, a, j]
-                l1 = pre[1, split, j] - pre[1, a, j]
-                spread = (mu * l0 - l1) + ((w1 - l1) - mu * (w - l0))
-                res[s, 0, j] = w
-                res[s, 1, j] = mu
-                res[s, 2, j] = max(spread / safe, 0.0)
+                _interval_stats(buf, j, lo[i], hi[i], pk[i], res, s)
             if ranked:
                 break
             increasing = True

@@ -206,8 +206,8 @@ def target_numba(
 
     ``members`` must be float32 or float64 CPU volumes of one dtype, the compute dtype; they
     are read in place when contiguous (else copied). ``disp`` is converted to that dtype.
-    ``radius`` is clamped to the dtype's largest finite value, as
-    :func:`midas_loss.cluster_modes` does. The kernel is compiled once per dtype, whatever the
+    ``radius`` is clamped to float64's largest finite value (the neighbourhood tests run in
+    float64), as :func:`midas_loss.cluster_modes` does. The kernel is compiled once per dtype, whatever the
     number of members. ``check``: the members' argument name, under which their values are
     checked as the kernel reads them (None: not checked).
 
@@ -226,7 +226,7 @@ def target_numba(
     counts = np.zeros((b_, h, w), dtype=np.int64)
     out = torch.empty(b_, slots, 3, h, w, dtype=dt)
     args = (
-        scalar(d, dt), scalar(eps, dt), scalar(sigma, dt), int(k), scalar(min(float(radius), float(torch.finfo(dt).max)), dt),
+        scalar(d, dt), scalar(eps, dt), scalar(sigma, dt), int(k), np.float64(min(float(radius), float(torch.finfo(torch.float64).max))),
         int(min_pts), scalar(label_weight, dt), scalar(label_scale, dt), bool(drop_noise),
     )
     spill = max_clusters is None

@@ -11,7 +11,8 @@ every ensemble member, fuses the members' modes with the label via
   row ``r``, column ``c`` of the image (see :mod:`.inference`).
 * Resumable: a file that exists and reads back (see ``verify``) with the same settings is
   skipped; a truncated or corrupt one is reported by name and regenerated; files written with
-  other settings stop the run unless ``overwrite``. Writes are atomic.
+  other settings, or by another version of the preset's target algorithm (the settings record
+  it, see :mod:`midas_loss.io.algorithm`), stop the run unless ``overwrite``. Writes are atomic.
 * Under ``torchrun`` (``WORLD_SIZE`` > 1) sample ``i`` of the (limited) list goes to rank
   ``i % WORLD_SIZE``; each rank uses GPU ``LOCAL_RANK`` when CUDA is available and writes only
   its own files; rank 0 prints the combined summary. Results do not depend on the number of
@@ -42,6 +43,7 @@ from torch import nn
 
 from ..core.checks import check_choice, check_number, check_optional_int
 from ..core.progress import Progress
+from ..io.algorithm import ALGORITHM_KEY, current_algorithm
 from ..io.cache import CACHE_SUFFIX
 from ..io.filelist import StereoSample, cache_path_for, read_filelist
 from ..io.images import Normalize
@@ -88,22 +90,22 @@ class _Job:
     max_in_flight: int | None
 
     def metadata(self, ensemble: str) -> dict[str, Any]:
-        """The settings stored in (and compared with) every cache file, JSON-normalised."""
+        """The settings stored in (and compared with) every cache file, JSON-normalised, with
+        the preset's target-algorithm version (see :mod:`midas_loss.io.algorithm`)."""
         hparams = dict(getattr(self.target, "hparams", {}))
-        return json.loads(
-            json.dumps(
-                {
-                    "preset": hparams.get("preset"),
-                    "hparams": hparams,
-                    "ensemble": ensemble,
-                    "pad_to": self.pad_to,
-                    "precision": self.precision,
-                    "normalize": self.normalize,
-                    "dtype": self.dtype,
-                },
-                sort_keys=True,
-            )
-        )
+        settings = {
+            "preset": hparams.get("preset"),
+            "hparams": hparams,
+            "ensemble": ensemble,
+            "pad_to": self.pad_to,
+            "precision": self.precision,
+            "normalize": self.normalize,
+            "dtype": self.dtype,
+        }
+        algorithm = current_algorithm(hparams.get("preset"))
+        if algorithm is not None:
+            settings[ALGORITHM_KEY] = algorithm
+        return json.loads(json.dumps(settings, sort_keys=True))
 
     def cache_path(self, sample: StereoSample) -> str:
         """Where ``sample``'s target goes."""
@@ -175,8 +177,9 @@ def generate_targets(
         The summary, combined over all ranks (the same on every rank).
 
     Raises:
-        ValueError: Existing files made with other settings (without ``overwrite``), bad
-            arguments, or a bad ensemble.
+        ValueError: Existing files made with other settings or another version of the
+            preset's target algorithm (without ``overwrite``), bad arguments, or a bad
+            ensemble.
         RuntimeError: The target worker processes could not be started
             (``midas_loss.offline.pipeline.WorkerStartError``; its cause is chained).
     """

@@ -1,8 +1,9 @@
 """Resuming a generation run: which cache files exist, are intact and match the settings.
 
 A file that exists and reads back with the same settings is kept; a truncated or corrupt one is
-reported by name and regenerated; files written with other settings (or without metadata) stop
-the run unless ``overwrite``. Temporaries that a killed run left behind are removed.
+reported by name and regenerated; files written with other settings, by another version of
+their preset's target algorithm (:func:`~midas_loss.io.algorithm.algorithm_problem`) or without
+metadata stop the run unless ``overwrite``. Temporaries that a killed run left behind are removed.
 Internal API of :mod:`midas_loss.offline`.
 """
 
@@ -13,10 +14,13 @@ import os
 import sys
 from typing import Any, NamedTuple
 
+from ..io.algorithm import ALGORITHM_KEY, algorithm_problem
 from ..io.cache import CacheFileError, verify_target
 from .dist import Shards
 
 __all__ = ["Scan", "scan_cache"]
+
+_SHOWN = 3
 
 
 class Scan(NamedTuple):
@@ -56,7 +60,7 @@ def scan_cache(
     todo_paths: list[str] = []
     skipped = 0
     regenerated: list[str] = []
-    mismatched: list[str] = []
+    mismatched: dict[str, list[Any]] = {}  # reason -> [count, first file]
     for i, path in files:
         if overwrite or not os.path.exists(path):
             todo.append(i)
@@ -74,25 +78,51 @@ def scan_cache(
             todo.append(i)
             todo_paths.append(path)
             continue
-        if meta is None or meta.get("settings") != settings:
-            old = meta.get("settings") if meta is not None else None
-            if isinstance(old, dict):
-                keys = sorted(k for k in set(old) | set(settings) if old.get(k) != settings.get(k))
-                mismatched.append(f"{path} (differs in {', '.join(keys)})")
-            else:
-                mismatched.append(f"{path} (no midas-loss metadata)")
-        else:
+        why = _mismatch(meta, settings)
+        if why is None:
             skipped += 1
+        else:
+            mismatched.setdefault(why, [0, path])[0] += 1
     _remove_stale_temporaries(todo_paths)
-    scans = shards.gather((len(todo), skipped, mismatched[:3], len(mismatched)))
-    n_mismatch = sum(s[3] for s in scans)
-    if n_mismatch:
-        first = [p for s in scans for p in s[2]][:3]
+    scans = shards.gather((len(todo), skipped, mismatched))
+    reasons: dict[str, list[Any]] = {}
+    for s in scans:
+        for why, (count, first) in s[2].items():
+            reasons.setdefault(why, [0, first])[0] += count
+    if reasons:
+        n = sum(count for count, _ in reasons.values())
+        shown = [f"{count} such as {first}: {why}" for why, (count, first) in sorted(reasons.items())]
+        more = f"; ... ({len(shown)} reasons in all)" if len(shown) > _SHOWN else ""
         raise ValueError(
-            f"out: {n_mismatch} existing cache file(s) were written with other settings or without "
-            f"metadata (e.g. {', '.join(first)}); pass overwrite=True (--overwrite) or another out folder"
+            f"out: {n} existing cache file(s) were written with other settings or without "
+            f"metadata ({'; '.join(shown[:_SHOWN])}{more}); pass overwrite=True (--overwrite) "
+            "to regenerate them, or another out folder"
         )
     return Scan(todo, skipped, regenerated, sum(s[0] for s in scans))
+
+
+def _mismatch(meta: dict[str, Any] | None, settings: dict[str, Any]) -> str | None:
+    """Why an existing file cannot be kept for a run with ``settings`` (``None``: it can).
+
+    The settings are compared key by key, except the target-algorithm version, which
+    :func:`~midas_loss.io.algorithm.algorithm_problem` judges (a file without it is version
+    1, which is current for the official preset but not for the paper preset).
+
+    Args:
+        meta: The file's metadata (``None``: none).
+        settings: The run's settings (what ``generate_targets`` stores).
+    """
+    old = meta.get("settings") if meta is not None else None
+    if not isinstance(old, dict):
+        return "without midas-loss metadata"
+    keys = sorted(
+        k for k in set(old) | set(settings) if k != ALGORITHM_KEY and old.get(k) != settings.get(k)
+    )
+    reasons = [f"differ in {', '.join(keys)}"] if keys else []
+    stale = algorithm_problem(meta)
+    if stale is not None:
+        reasons.append(stale)
+    return " and ".join(reasons) or None
 
 
 def _remove_stale_temporaries(paths: list[str]) -> None:

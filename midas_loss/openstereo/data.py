@@ -27,6 +27,7 @@ from torch import Tensor
 from ..adapters.keys import find_target
 from ..core.slots import pad_slots
 from ..io import CacheFileError, load_target, read_metadata, read_target_shape
+from ..io.algorithm import algorithm_problem
 from .config import MidasConfig
 from .loss import TARGET_KEY
 
@@ -107,11 +108,12 @@ def cache_file_for(cache_dir: str, root: str, disp_path: str) -> str:
 
 def check_cache(path: str, num_bins: int) -> None:
     """Start-up check of one cache file: it reads, and its metadata (when it has any: the
-    authors' files have none) was built for ``num_bins`` bins.
+    authors' files have none) was built for ``num_bins`` bins by this package's target
+    algorithm of its preset (:func:`~midas_loss.io.algorithm.algorithm_problem`).
 
     Raises:
         CacheFileError: A missing or unreadable file.
-        ValueError: Metadata for another number of bins.
+        ValueError: Metadata for another number of bins or another target algorithm.
     """
     read_target_shape(path)
     meta = read_metadata(path)
@@ -119,6 +121,13 @@ def check_cache(path: str, num_bins: int) -> None:
         raise ValueError(
             f"MIDAS.CACHE_DIR: expected targets for MODEL.MAX_DISP = {num_bins} bins, "
             f"{path} was generated for {meta['num_bins']}"
+        )
+    stale = algorithm_problem(meta)
+    if stale is not None:
+        raise ValueError(
+            f"MIDAS.CACHE_DIR: expected targets of this midas-loss's target algorithm, {path} was "
+            f"{stale}; regenerate the cache: midas-loss generate --root DATA_PATH --out CACHE_DIR "
+            "--overwrite"
         )
 
 
