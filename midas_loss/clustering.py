@@ -53,7 +53,7 @@ from .kernels.scan import (
     unpack_order_index,
 )
 
-__all__ = ["cluster_modes"]
+__all__ = ["cluster_modes", "cluster_options", "stack_row_parts"]
 
 def _as_points(modes: Tensor | Sequence[Tensor]) -> Tensor:
     if isinstance(modes, Tensor):
@@ -120,7 +120,7 @@ def cluster_modes(
         - output: (B, K', 3, H, W)
     """
     pts = _as_points(modes)
-    b_, n, _, h, w = pts.shape
+    b_, _, _, h, w = pts.shape
     disp = check_disparity("disp", disp, b_, h, w)
     num_bins = int(check_number("num_bins", num_bins, minimum=1, integer=True))
     check_number("radius", radius, minimum=0.0)
@@ -132,28 +132,66 @@ def cluster_modes(
         raise ValueError(f"disp: expected device {pts.device} (that of modes), got {disp.device}")
 
     dt = torch.promote_types(pts.dtype, torch.float32)
-    options = {
-        # The neighbourhood tests run in float64. A radius of inf would break the strict
-        # "gap > radius" test that opens the first cluster: any finite gap is within the
-        # largest finite value, so that is the same neighbourhood.
-        "radius": min(float(radius), float(torch.finfo(torch.float64).max)),
-        "min_pts": min_pts,
-        "label_weight": label_weight,
-        "label_scale": label_scale,
-        "max_clusters": max_clusters,
-        "drop_noise": drop_noise,
-    }
+    options = cluster_options(radius, min_pts, label_weight, label_scale, max_clusters, drop_noise)
     if use_numba(backend, pts, disp):
         from .kernels.cluster_numba import cluster_numba
 
         return cluster_numba(pts.to(dt), disp.to(dt), num_bins, **options)
-    rows = chunks.rows_per_chunk(b_ * (n + 1) * w, chunks.CLUSTER_POINTS, h)
+    return _cluster_torch(pts, disp, num_bins, options, dt)
+
+
+def cluster_options(
+    radius: float,
+    min_pts: int,
+    label_weight: float,
+    label_scale: float,
+    max_clusters: int | None,
+    drop_noise: bool,
+) -> dict:
+    """The clustering's options as both back-ends take them (validated arguments)."""
+    return {
+        # The neighbourhood tests run in float64. A radius of inf would break the strict
+        # "gap > radius" test that opens the first cluster: any finite gap is within the
+        # largest finite value, so that is the same neighbourhood.
+        "radius": min(float(radius), float(torch.finfo(torch.float64).max)),
+        "min_pts": int(min_pts),
+        "label_weight": label_weight,
+        "label_scale": label_scale,
+        "max_clusters": max_clusters,
+        "drop_noise": bool(drop_noise),
+    }
+
+
+def _cluster_torch(pts: Tensor, disp: Tensor, num_bins: int, options: dict, dt: torch.dtype) -> Tensor:
+    """The vectorized clustering of validated inputs, in the compute dtype ``dt``, in row
+    chunks of at most :data:`~midas_loss.kernels.chunks.CLUSTER_POINTS` point-pixels
+    (:data:`~midas_loss.kernels.chunks.CLUSTER_DEVICE_POINTS` on the accelerator's schedule).
+
+    Shape:
+        - pts: (B, N, 3, H, W)
+        - disp: (B, H, W)
+        - output: (B, K', 3, H, W)
+    """
+    b_, n, _, h, w = pts.shape
+    budget = chunks.budget_for(pts.device, chunks.CLUSTER_POINTS, chunks.CLUSTER_DEVICE_POINTS)
+    rows = chunks.rows_per_chunk(b_ * (n + 1) * w, budget, h)
     parts = [
         _cluster_rows(pts[..., r0:r1, :].to(dt), disp[:, r0:r1].to(dt), num_bins, **options)
         for r0, r1 in chunks.row_ranges(h, rows)
     ]
-    k_out = max_clusters if max_clusters is not None else max((q.shape[1] for q in parts), default=0)
-    out = empty_params(b_, k_out, h, w, dtype=dt, device=pts.device)
+    return stack_row_parts(parts, options["max_clusters"], (b_, h, w), dt, pts.device)
+
+
+def stack_row_parts(
+    parts: list[Tensor], k_out: int | None, shape: tuple[int, int, int], dtype: torch.dtype, device: torch.device
+) -> Tensor:
+    """Row chunks' parameters (B, K_i, 3, h_i, W) as one (B, K, 3, H, W) tensor, K = ``k_out``
+    or the largest K_i, the slots a chunk lacks empty (0, 0, 1)."""
+    b_, h, w = shape
+    k = k_out if k_out is not None else max((q.shape[1] for q in parts), default=0)
+    if len(parts) == 1 and parts[0].shape[1] == k:
+        return parts[0]
+    out = empty_params(b_, k, h, w, dtype=dtype, device=device)
     r0 = 0
     for q in parts:
         out[:, : q.shape[1], :, r0 : r0 + q.shape[3]] = q

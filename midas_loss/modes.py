@@ -61,6 +61,7 @@ from .core.checks import (
     check_volume_values,
 )
 from .core.dtypes import index_dtype
+from .core.schedule import device_schedule
 from .core.slots import EMPTY_SLOT, empty_params, pad_slots
 from .kernels import chunks
 from .kernels.runtime import Backend, use_numba
@@ -87,10 +88,16 @@ def _peaks(x: Tensor, asc: Tensor, desc: Tensor, eps: float) -> Tensor:
     return peak
 
 
-def _row_chunks(b: int, d: int, h: int, w: int) -> list[tuple[int, int]]:
-    """Row ranges of at most :data:`~midas_loss.kernels.chunks.MODES_ELEMENTS` volume elements
-    and at most 1 / :data:`~midas_loss.kernels.chunks.MODES_MIN_CHUNKS` of the volume."""
-    budget = min(chunks.MODES_ELEMENTS, max(b * d * w, (b * d * h * w) // chunks.MODES_MIN_CHUNKS))
+def _row_chunks(b: int, d: int, h: int, w: int, device: torch.device) -> list[tuple[int, int]]:
+    """Row ranges of a (B, D, H, W) volume (B may count every member's images) for the torch
+    code. On a CPU: at most :data:`~midas_loss.kernels.chunks.MODES_ELEMENTS` volume elements
+    and at most 1 / :data:`~midas_loss.kernels.chunks.MODES_MIN_CHUNKS` of the volume (cache
+    sized). On the accelerator's schedule: at most
+    :data:`~midas_loss.kernels.chunks.MODES_DEVICE_ELEMENTS` (few chunks, few launches)."""
+    if device_schedule(device):
+        budget = chunks.MODES_DEVICE_ELEMENTS
+    else:
+        budget = min(chunks.MODES_ELEMENTS, max(b * d * w, (b * d * h * w) // chunks.MODES_MIN_CHUNKS))
     return chunks.row_ranges(h, chunks.rows_per_chunk(b * d * w, budget, h))
 
 
@@ -192,12 +199,15 @@ def _interval_stats(x: Tensor, idx: Tensor, lo: Tensor, hi: Tensor, valid: Tenso
     starts = torch.full((b, d + 1, h, w), -1, dtype=torch.int64, device=dev)
     starts.scatter_(1, torch.where(valid, lo, d), torch.where(valid, lo * (k + 1) + rank, -1))
     code = running_max(starts[:, :d], 1)
+    del starts
     owner = torch.remainder(code.clamp_min(0), k + 1)
     inside = (code >= 0) & (bins <= hi.gather(1, owner))
+    del code
+    off = bins - idx.gather(1, owner)  # d - m of the owner's peak
     slot = torch.where(inside, owner, k)  # slot k collects the bins no mode owns
-    p = x.to(torch.float64)
-    off = (bins - idx.gather(1, owner)).to(torch.float64)  # d - m of the owner's peak
-    sums = torch.stack([p, off * p], 2)  # (B, D, 2, h, W)
+    sums = x.new_empty((b, d, 2, h, w), dtype=torch.float64)  # (p, (d - m) p) per bin
+    sums[:, :, 0] = x
+    torch.mul(sums[:, :, 0], off, out=sums[:, :, 1])
 
     acc = sums.new_zeros(b, k + 1, 2, h, w)
     acc.scatter_add_(1, slot.unsqueeze(2).expand_as(sums), sums)
@@ -207,10 +217,11 @@ def _interval_stats(x: Tensor, idx: Tensor, lo: Tensor, hi: Tensor, valid: Tenso
     mu = idx.to(torch.float64) + mu_r
     # Bins with d - m <= floor(mu - m) go left (slot), the others right (slot + k + 1): split
     # relative to the peak, so a mu that rounds onto a bin from below still puts that bin right.
-    split = mu_r.floor().to(torch.int64).gather(1, owner)
-    side = torch.where(inside & (off > split), slot + (k + 1), slot)
+    right = inside & (off > mu_r.floor().to(torch.int64).gather(1, owner))
+    del owner, off, inside
+    slot.add_(right.to(torch.int64), alpha=k + 1)
     acc = sums.new_zeros(b, 2 * (k + 1), 2, h, w)
-    acc.scatter_add_(1, side.unsqueeze(2).expand_as(sums), sums)
+    acc.scatter_add_(1, slot.unsqueeze(2).expand_as(sums), sums)
     l0, l1 = acc[:, :k, 0], acc[:, :k, 1]
     r0, r1 = acc[:, k + 1 : 2 * k + 1, 0], acc[:, k + 1 : 2 * k + 1, 1]
     spread = (mu_r * l0 - l1) + (r1 - mu_r * r0)
@@ -293,7 +304,7 @@ def find_modes(
     if check_values:
         check_volume_values("prob", prob)
     b, d, h, w = prob.shape
-    parts = [_chunk_modes(prob[:, :, r0:r1], eps, sigma, max_modes) for r0, r1 in _row_chunks(b, d, h, w)]
+    parts = [_chunk_modes(prob[:, :, r0:r1], eps, sigma, max_modes) for r0, r1 in _row_chunks(b, d, h, w, prob.device)]
     out_dtype = torch.promote_types(prob.dtype, torch.float32)
     if not parts:
         return empty_params(b, max_modes or 0, h, w, dtype=out_dtype, device=prob.device)
@@ -328,7 +339,7 @@ def count_modes(
     check_volume_values("prob", prob)
     b, d, h, w = prob.shape
     counts = []
-    for r0, r1 in _row_chunks(b, d, h, w):
+    for r0, r1 in _row_chunks(b, d, h, w, prob.device):
         x = prob[:, :, r0:r1]
         asc, desc = _edges(x, sigma)
         counts.append(_peaks(x, asc, desc, eps).sum(1))

@@ -8,7 +8,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from .clustering import cluster_modes
+from .clustering import _cluster_torch, cluster_modes, cluster_options, stack_row_parts
 from .core.checks import (
     check_choice,
     check_disparity,
@@ -18,7 +18,7 @@ from .core.checks import (
     check_optional_int,
 )
 from .kernels.runtime import BACKENDS, Backend, use_numba
-from .modes import find_modes
+from .modes import _chunk_modes, _row_chunks, find_modes
 from .official import (
     RELEASE_LABEL_REPEATS,
     RELEASE_ROUNDS,
@@ -191,6 +191,11 @@ def midas_target(
                 )
     if check_values:
         check_member_values("member_probs", members)
+    if len({m.dtype for m in members}) == 1:
+        return _torch_target(
+            members, disp, eps=eps, sigma=sigma, max_modes=max_modes,
+            options=cluster_options(radius, min_pts, label_weight, label_scale, max_clusters, drop_noise),
+        )
     modes = [
         find_modes(m, eps=eps, sigma=sigma, max_modes=max_modes, check_values=False, backend=backend)
         for m in members
@@ -207,6 +212,35 @@ def midas_target(
         drop_noise=drop_noise,
         backend=backend,
     )
+
+
+def _torch_target(
+    members: list[Tensor], disp: Tensor, *, eps: float, sigma: float, max_modes: int | None, options: dict
+) -> Tensor:
+    """The paper target on the vectorized torch code, for validated members of one dtype.
+
+    Row chunks hold every member's rows at once (concatenated along the batch), so a chunk
+    costs one pass of Algorithm 1 and one clustering, whatever the number of members: on an
+    accelerator a fixed number of launches per chunk (see ``tests/test_device_ops.py``).
+    Chunks follow :func:`midas_loss.modes._row_chunks` (the schedule's budget) for the volume,
+    then the clustering's own budget for the modes.
+
+    Shape:
+        - members: M x (B, D, H, W)
+        - disp: (B, H, W)
+        - output: (B, K', 3, H, W)
+    """
+    m = len(members)
+    b, d, h, w = members[0].shape
+    dt = torch.promote_types(members[0].dtype, torch.float32)
+    parts = []
+    for r0, r1 in _row_chunks(m * b, d, h, w, members[0].device):
+        x = torch.cat([p[:, :, r0:r1] for p in members]) if m > 1 else members[0][:, :, r0:r1]
+        modes = _chunk_modes(x, eps, sigma, max_modes)  # (M * B, K, 3, rows, W)
+        k = modes.shape[1]
+        pts = modes.view(m, b, k, 3, r1 - r0, w).transpose(0, 1).reshape(b, m * k, 3, r1 - r0, w)
+        parts.append(_cluster_torch(pts, disp[:, r0:r1], d, options, dt))
+    return stack_row_parts(parts, options["max_clusters"], (b, h, w), dt, members[0].device)
 
 
 class MidasTarget(nn.Module):

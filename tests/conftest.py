@@ -19,7 +19,7 @@ settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
 
 
 #: Ids of the ``backend`` parameter (tests/_backends.py).
-_BACKEND_IDS = ("torch", "numba")
+_BACKEND_IDS = ("torch", "numba", "device")
 
 
 def _seed_key(node: pytest.Item) -> str:

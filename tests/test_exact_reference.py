@@ -17,7 +17,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from _backends import BACKENDS
+from _backends import SCHEDULED_BACKENDS, select_backend
 from _reference import algorithm1, cluster_reference
 
 from midas_loss import MidasTarget, find_modes
@@ -71,10 +71,13 @@ def compare_targets(members: list[torch.Tensor], label: torch.Tensor, out: torch
     return bad
 
 
-@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("backend", SCHEDULED_BACKENDS)
 @pytest.mark.parametrize("dtype", DTYPES, ids=["float64", "float32"])
 @pytest.mark.parametrize(("d", "n"), SIZES, ids=[f"D{d}" for d, _ in SIZES])
-def test_paper_preset_equals_reference_on_every_pixel(d: int, n: int, dtype: torch.dtype, backend: str) -> None:
+def test_paper_preset_equals_reference_on_every_pixel(
+    d: int, n: int, dtype: torch.dtype, backend: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    backend = select_backend(backend, monkeypatch)
     members, label = noisy_ensemble(3, d, n, dtype)
     out = MidasTarget(backend=backend)(members, label)
     tol = 1e-5 if dtype == torch.float32 else 1e-9
@@ -82,12 +85,13 @@ def test_paper_preset_equals_reference_on_every_pixel(d: int, n: int, dtype: tor
     assert not bad, f"{len(bad)} of {n} pixels differ; first: {bad[:3]}"
 
 
-@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("backend", SCHEDULED_BACKENDS)
 @pytest.mark.parametrize("dtype", DTYPES, ids=["float64", "float32"])
 @pytest.mark.parametrize(("d", "n"), SIZES, ids=[f"D{d}" for d, _ in SIZES])
 def test_find_modes_equals_reference_and_one_bin_modes_sit_on_their_bins(
-    d: int, n: int, dtype: torch.dtype, backend: str
+    d: int, n: int, dtype: torch.dtype, backend: str, monkeypatch: pytest.MonkeyPatch
 ) -> None:
+    backend = select_backend(backend, monkeypatch)
     members, _ = noisy_ensemble(1, d, n, dtype)
     prob = members[0]
     out = find_modes(prob, backend=backend).double().numpy()
@@ -131,9 +135,10 @@ CONSTRUCTED = [
 ]
 
 
-@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("backend", SCHEDULED_BACKENDS)
 @pytest.mark.parametrize("dtype", DTYPES, ids=["float64", "float32"])
-def test_constructed_ties_at_the_radius(dtype: torch.dtype, backend: str) -> None:
+def test_constructed_ties_at_the_radius(dtype: torch.dtype, backend: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    backend = select_backend(backend, monkeypatch)
     d = 48
     members = [
         torch.from_numpy(np.stack([_spikes(d, CONSTRUCTED[x][0][i], dtype) for x in range(len(CONSTRUCTED))], -1))

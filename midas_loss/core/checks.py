@@ -7,7 +7,8 @@ wrong shape or value; nothing here uses ``assert``.
 
 The helpers that inspect tensor *values* (finiteness, signs) synchronise with the device; they
 are called once per public call, never inside loops, and can be skipped with ``check_values=False``
-where a function offers that.
+where a function offers that. :func:`assert_volume_values` checks a volume without synchronising
+(for the accelerator's schedule and ``torch.compile``).
 """
 
 from __future__ import annotations
@@ -97,10 +98,47 @@ def check_volume_values(name: str, t: Tensor) -> None:
             check_nonnegative_values(name, t)
 
 
+def assert_volume_values(name: str, t: Tensor) -> None:
+    """:func:`check_volume_values` without a host synchronisation: ``torch._assert_async``.
+
+    Five operations (``aminmax``, the rule, the assertion) and no wait for the device. On a
+    CPU tensor (and in eager mode) a failure raises at once, the same ``ValueError`` as
+    :func:`check_volume_values` (it then reads the volume again for the message). On CUDA it
+    is a device-side assertion carrying the message below, reported at a later
+    synchronisation, after which the CUDA context is unusable (the process must restart);
+    under ``torch.compile`` the compiled assertion raises with that message.
+    """
+    if not t.numel():
+        return
+    low, high = torch.aminmax(t)
+    ok = (low >= 0) & (high < float("inf"))
+    message = (
+        f"{name}: expected finite, non-negative probabilities, got a NaN, an infinite or a "
+        "negative entry (checked on the device without a host synchronisation)"
+    )
+    if t.device.type != "cpu" or torch.compiler.is_compiling():
+        torch._assert_async(ok, message)
+        return
+    try:
+        torch._assert_async(ok, message)
+        return
+    except RuntimeError:
+        pass
+    check_volume_values(name, t)  # raises, with the detailed message
+    raise ValueError(message)
+
+
 def check_member_values(name: str, members: Sequence[Tensor]) -> None:
-    """:func:`check_volume_values` of every member, named ``name[i]``."""
-    for i, m in enumerate(members):
-        check_volume_values(f"{name}[{i}]", m)
+    """:func:`check_volume_values` of every member, named ``name[i]``, with one device sync for
+    all of them (members on one device); only where one fails are they checked one by one."""
+    flags = []
+    for m in members:
+        if m.numel():
+            low, high = torch.aminmax(m)
+            flags.append((low >= 0) & (high < float("inf")))
+    if flags and not bool(torch.stack(flags).all()):
+        for i, m in enumerate(members):
+            check_volume_values(f"{name}[{i}]", m)
 
 
 def check_logits(name: str, value: Any, *, check_values: bool = False) -> Tensor:

@@ -18,11 +18,14 @@ import torch
 from ..core.schedule import device_schedule
 
 __all__ = [
+    "CLUSTER_DEVICE_POINTS",
     "CLUSTER_POINTS",
     "DME_CPU_ELEMENTS",
     "DME_DEVICE_ELEMENTS",
+    "MODES_DEVICE_ELEMENTS",
     "MODES_ELEMENTS",
     "MODES_MIN_CHUNKS",
+    "OFFICIAL_DEVICE_ELEMENTS",
     "RENDER_CPU_ELEMENTS",
     "RENDER_DEVICE_ELEMENTS",
     "budget_for",
@@ -33,19 +36,37 @@ __all__ = [
 
 #: Algorithm 1 (torch code): volume elements (B * D * rows * W) of one row chunk.
 MODES_ELEMENTS: int = 1 << 21
+#: Algorithm 1 and the paper target (torch code) on the accelerator's schedule: volume elements
+#: (M * B * D * rows * W, every member's rows at once) of one row chunk. About 62 bytes of work
+#: space per element at the peak (measured on CPU under MIDAS_SCHEDULE=device), so about 8.3 GB;
+#: a 540x960 image of 9 members at D = 192 (0.9 G elements) takes 7 chunks. Lower it (here, at
+#: run time) on a device with less free memory; each chunk costs about 320 launches.
+MODES_DEVICE_ELEMENTS: int = 1 << 27
 #: Algorithm 1 (torch code): at least this many row chunks per volume (caps the work space at
 #: about 2.5x the input on small volumes, ~35 bytes per chunk element).
 MODES_MIN_CHUNKS: int = 8
 #: Clustering (torch code): point-pixels (B * (N + 1) * rows * W) of one row chunk.
 CLUSTER_POINTS: int = 1 << 22
+#: Clustering (torch code) on the accelerator's schedule: point-pixels of one row chunk (about
+#: 100 bytes of work space each at the peak, so about 3.4 GB).
+CLUSTER_DEVICE_POINTS: int = 1 << 25
+#: The official preset (torch code) on the accelerator's schedule: volume elements
+#: (M * B * D * rows * W, every member's rows at once) of one row chunk. About 40 bytes of work
+#: space per float32 element at the peak (about 10 GiB); a 540x960 image of 9 members at
+#: D = 192 (0.9 G elements) takes 4 chunks (docs/performance.md).
+OFFICIAL_DEVICE_ELEMENTS: int = 1 << 28
 #: Rendering and the fused mixture CE on CPU: (B, K, D, rows, W) elements per worker thread.
 RENDER_CPU_ELEMENTS: int = 1 << 21
-#: Rendering and the fused mixture CE on accelerators: (B, K, D, rows, W) elements.
-RENDER_DEVICE_ELEMENTS: int = 1 << 25
+#: Rendering and the fused mixture CE on accelerators: (B, K, D, rows, W) elements; for the
+#: fused CE the chunk's whole work space, (K + 2) B D rows W elements (1 GiB in float32).
+#: 540x960 with D = 192 and K = 4 modes takes 5 chunks at B = 2, 3 at B = 1; 256x512 at B = 2
+#: takes 2 (docs/performance.md, "Launches on the device schedule").
+RENDER_DEVICE_ELEMENTS: int = 1 << 28
 #: DME on CPU: volume elements of one chunk (its ~20 passes then run from cache).
 DME_CPU_ELEMENTS: int = 1 << 20
-#: DME on accelerators: volume elements of one chunk (caps the temporaries' memory).
-DME_DEVICE_ELEMENTS: int = 1 << 26
+#: DME on accelerators: volume elements of one chunk (caps the temporaries' memory, about 12
+#: bytes per element: 3 GiB). One chunk up to B = 2 at 540x960 with D = 192.
+DME_DEVICE_ELEMENTS: int = 1 << 28
 
 
 def budget_for(device: torch.device, cpu: int, accelerator: int) -> int:

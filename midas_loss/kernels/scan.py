@@ -6,6 +6,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from ..core.schedule import device_schedule
+
 __all__ = ["pack_order_key", "running_max", "running_min_reversed", "unpack_order_index"]
 
 
@@ -30,17 +32,23 @@ def _log_scan(x: Tensor, dim: int, op, reverse: bool) -> Tensor:
 
 
 def running_max(x: Tensor, dim: int) -> Tensor:
-    """Inclusive running maximum along ``dim`` (log-step scan; may reuse ``x``'s memory).
+    """Inclusive running maximum along ``dim`` (may reuse ``x``'s memory).
 
-    ``torch.cummax`` also computes arg-indices and is an order of magnitude slower on CPU for
-    the small integer tensors used here; ceil(log2(n)) shifted maxima give the same values.
+    On a CPU a log-step scan: ``torch.cummax`` also computes arg-indices and is an order of
+    magnitude slower there for the small integer tensors used here; ceil(log2(n)) shifted
+    maxima give the same values. On the accelerator's schedule one ``cummax`` (one launch
+    instead of about 6 * log2(n)).
     """
+    if device_schedule(x.device):
+        return torch.cummax(x, dim).values
     return _log_scan(x, dim, torch.maximum, reverse=False)
 
 
 def running_min_reversed(x: Tensor, dim: int) -> Tensor:
-    """Inclusive running minimum along ``dim`` from the far end (log-step scan; may reuse
-    ``x``'s memory)."""
+    """Inclusive running minimum along ``dim`` from the far end (may reuse ``x``'s memory);
+    log-step or one ``cummin``, as :func:`running_max`."""
+    if device_schedule(x.device):
+        return torch.cummin(x.flip(dim), dim).values.flip(dim)
     return _log_scan(x, dim, torch.minimum, reverse=True)
 
 
