@@ -433,3 +433,37 @@ def test_release_pipeline_and_correction():
     ours_c = official_label_correction(ours[None], disp)
     torch.testing.assert_close(ours_c[:, 0, :2], theirs_c[:, 0, :2], atol=2e-6, rtol=0)
     torch.testing.assert_close(ours_c[:, 0, 2], theirs_c[:, 0, 2], atol=2e-3, rtol=0)
+
+
+# --------------------------------------------------------------------------------------------
+# the accelerator's schedule (MIDAS_SCHEDULE=device): the same comparisons
+# --------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_device_schedule_matches_references(monkeypatch, dtype):
+    # the vectorized code takes the accelerator's arrangement (midas_loss.official._device_*)
+    monkeypatch.setenv("MIDAS_SCHEDULE", "device")
+    for d in (48, 192, 257):
+        test_split_matches_reference_on_random_volumes(d, dtype)
+    test_cluster_matches_reference(dtype)
+    if dtype == torch.float32:
+        test_split_batch_rounds_and_row_chunks(monkeypatch)
+        test_split_adversarial_shapes()
+        test_split_ignores_d_over_256_wraparound()
+        test_split_small_d_and_empty()
+        test_split_half_precision(torch.float16)
+        test_split_does_not_modify_input()
+        test_cluster_hand_made_cases()
+        test_cluster_knobs_and_exhaustion()
+        test_cluster_does_not_modify_input_and_half()
+        test_cluster_row_chunks(monkeypatch)
+
+
+def test_device_schedule_matches_release(monkeypatch):
+    _release_functions()  # opt-in, as above
+    monkeypatch.setenv("MIDAS_SCHEDULE", "device")
+    for d in (48, 192, 256):
+        test_release_mode_split(d)
+    test_release_mode_split_deviation_at_last_bin()
+    test_release_pipeline_and_correction()

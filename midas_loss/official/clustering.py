@@ -13,6 +13,11 @@ on where a pixel lies in its chunk, on the thread count or on the SIMD width (to
 columns left over by its vector blocks in another order), so a pixel's target does not depend
 on the image around it, and the compiled kernel (:mod:`midas_loss.kernels.official_numba`)
 can use the same order.
+
+On the accelerator's schedule (:mod:`midas_loss.core.schedule`) the same float operations run
+in an arrangement with far fewer operations, in chunks of
+:data:`midas_loss.kernels.chunks.OFFICIAL_DEVICE_ELEMENTS`: :mod:`._device_clustering`, with
+the same results bit for bit.
 """
 
 from __future__ import annotations
@@ -28,8 +33,11 @@ from ..core.checks import (
     check_same_device,
 )
 from ..core.dtypes import compute_dtype
+from ..core.schedule import device_schedule
 from ..core.slots import EMPTY_SLOT
+from ..kernels import chunks
 from ..kernels.chunks import row_ranges, rows_per_chunk
+from ._device_clustering import cluster_device
 from .modes import CHUNK_ELEMENTS, RELEASE_ROUNDS
 
 __all__ = [
@@ -246,23 +254,48 @@ def official_cluster_modes(
     out = torch.empty(batch, rounds, 3, height, width, dtype=modes.dtype, device=modes.device)
     if out.numel() == 0:
         return out
+    knobs = dict(
+        radius=radius,
+        min_pts=min_pts,
+        label_weight=label_weight,
+        label_scale=label_scale,
+        label_repeats=label_repeats,
+        rounds=rounds,
+    )
+    if device_schedule(modes.device):
+        return _cluster_modes_device(modes, disp, out, cdtype, knobs)
     rows = rows_per_chunk(8 * (num + 1) * width, CHUNK_ELEMENTS, height)
     for bi in range(batch):
         for h0, h1 in row_ranges(height, rows):
             part = modes[bi, :, :, h0:h1].to(cdtype)
             w, mu, b = (part[:, c].reshape(num, (h1 - h0) * width) for c in range(3))
             label = disp[bi, h0:h1].reshape(-1).to(cdtype)
-            res = _cluster_chunk(
-                w,
-                mu,
-                b,
-                label,
-                radius=radius,
-                min_pts=min_pts,
-                label_weight=label_weight,
-                label_scale=label_scale,
-                label_repeats=label_repeats,
-                rounds=rounds,
-            )
+            res = _cluster_chunk(w, mu, b, label, **knobs)
             out[bi, :, :, h0:h1] = res.view(rounds, 3, h1 - h0, width).to(modes.dtype)
+    return out
+
+
+def device_cluster_work(points: int, rounds: int) -> int:
+    """Work-space elements per pixel of the clustering on the accelerator's schedule
+    (internal API): about ``4 * rounds + 8`` per point."""
+    return points * (4 * rounds + 8)
+
+
+def _cluster_modes_device(
+    modes: Tensor, disp: Tensor, out: Tensor, dtype: torch.dtype, knobs: dict
+) -> Tensor:
+    """:func:`official_cluster_modes` on the accelerator's schedule: chunks of the device
+    budget (:data:`midas_loss.kernels.chunks.OFFICIAL_DEVICE_ELEMENTS`), the same results."""
+    batch, num, _, height, width = modes.shape
+    rounds = knobs["rounds"]
+    budget = chunks.budget_for(modes.device, CHUNK_ELEMENTS, chunks.OFFICIAL_DEVICE_ELEMENTS)
+    per_row = device_cluster_work(num + 1, rounds) * width
+    power = sum_level_power(num + 1)
+    for bs, rs in chunks.chunk_slices(batch, height, per_row, budget):
+        part = modes[bs, :, :, rs]
+        nb, _, _, nr, _ = part.shape
+        w, mu, b = part.permute(2, 1, 0, 3, 4).reshape(3, num, nb * nr * width).to(dtype).unbind(0)
+        label = disp[bs, rs].reshape(-1).to(dtype)
+        res = cluster_device(w, mu, b, label, **knobs, power=power, levels=SUM_LEVELS)
+        out[bs, :, :, rs] = res.view(rounds, 3, nb, nr, width).permute(2, 0, 1, 3, 4)
     return out

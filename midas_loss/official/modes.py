@@ -25,6 +25,12 @@ scales with the cell's own mass (float32 results agree with the release's float3
 ~1e-4 in mu and b, float64 ones to ~1e-13). Large images are processed in row chunks
 (:data:`CHUNK_ELEMENTS` volume elements each), which bounds the working memory to about 10
 chunk-sized arrays.
+
+On the accelerator's schedule (a GPU, or ``MIDAS_SCHEDULE=device``;
+:mod:`midas_loss.core.schedule`) the same float operations run in an arrangement with far
+fewer operations (kernel launches), in chunks of
+:data:`midas_loss.kernels.chunks.OFFICIAL_DEVICE_ELEMENTS`: :mod:`._device_modes`. The results
+are the same bit for bit.
 """
 
 from __future__ import annotations
@@ -36,8 +42,11 @@ from torch import Tensor
 
 from ..core.checks import check_number, check_volume
 from ..core.dtypes import compute_dtype
+from ..core.schedule import device_schedule
 from ..core.slots import EMPTY_SLOT
+from ..kernels import chunks
 from ..kernels.chunks import row_ranges, rows_per_chunk
+from ._device_modes import split_device, split_tables
 
 __all__ = ["CHUNK_ELEMENTS", "RELEASE_ROUNDS", "official_find_modes"]
 
@@ -249,6 +258,8 @@ def official_find_modes(
     out = torch.empty(batch, rounds, 3, height, width, dtype=prob.dtype, device=prob.device)
     if out.numel() == 0:
         return out
+    if device_schedule(prob.device):
+        return _find_modes_device(prob, out, eps, rounds, cdtype)
     rows = rows_per_chunk(num_bins * width, CHUNK_ELEMENTS, height)
     for bi in range(batch):
         for h0, h1 in row_ranges(height, rows):
@@ -257,3 +268,20 @@ def official_find_modes(
             out[bi, :, :, h0:h1] = res.view(rounds, 3, h1 - h0, width).to(prob.dtype)
     return out
 
+
+
+def _find_modes_device(
+    prob: Tensor, out: Tensor, eps: float, rounds: int, dtype: torch.dtype
+) -> Tensor:
+    """:func:`official_find_modes` on the accelerator's schedule: chunks of the device budget
+    (:data:`midas_loss.kernels.chunks.OFFICIAL_DEVICE_ELEMENTS`), the same results."""
+    batch, num_bins, height, width = prob.shape
+    budget = chunks.budget_for(prob.device, CHUNK_ELEMENTS, chunks.OFFICIAL_DEVICE_ELEMENTS)
+    for bs, rs in chunks.chunk_slices(batch, height, num_bins * width, budget):
+        part = prob[bs, :, rs]
+        nb, _, nr, _ = part.shape
+        table = split_tables(num_bins, nb * nr * width, dtype, prob.device)
+        table[2].view(num_bins, nb, nr, width).copy_(part.transpose(0, 1))
+        res = split_device(table, eps, rounds)
+        out[bs, :, :, rs] = res.view(rounds, 3, nb, nr, width).permute(2, 0, 1, 3, 4)
+    return out

@@ -6,6 +6,10 @@ followed by its chain clustering with the label point
 numba installed, ``backend="auto"`` runs both in one compiled pass
 (:mod:`midas_loss.kernels.official_numba`), which performs the same float operations in the
 same order as the vectorized code (tests/test_official_fused.py compares them at atol=0).
+On the accelerator's schedule (a GPU, or ``MIDAS_SCHEDULE=device``), members of one dtype are
+processed together, per row chunk of :data:`midas_loss.kernels.chunks.OFFICIAL_DEVICE_ELEMENTS`
+volume elements: one mode split of all members' pixels side by side, then their clustering
+(about 580 operations per chunk; the same results bit for bit).
 """
 
 from __future__ import annotations
@@ -22,9 +26,20 @@ from ..core.checks import (
     check_number,
     check_same_device,
 )
+from ..core.dtypes import compute_dtype
+from ..core.schedule import device_schedule
+from ..kernels import chunks
 from ..kernels.runtime import Backend, use_numba
-from .clustering import RELEASE_LABEL_REPEATS, official_cluster_modes, sum_level_power
-from .modes import RELEASE_ROUNDS, official_find_modes
+from ._device_clustering import cluster_device
+from ._device_modes import split_device, split_tables
+from .clustering import (
+    RELEASE_LABEL_REPEATS,
+    SUM_LEVELS,
+    device_cluster_work,
+    official_cluster_modes,
+    sum_level_power,
+)
+from .modes import CHUNK_ELEMENTS, RELEASE_ROUNDS, official_find_modes
 
 __all__ = ["official_target"]
 
@@ -120,6 +135,16 @@ def official_target(
             )
     if check_values:
         check_member_values("member_probs", members)
+    knobs = dict(
+        radius=radius,
+        min_pts=min_pts,
+        label_weight=label_weight,
+        label_scale=label_scale,
+        label_repeats=label_repeats,
+        rounds=cluster_rounds,
+    )
+    if len(dtypes) == 1 and device_schedule(members[0].device):
+        return _target_device(members, disp, eps, split_rounds, knobs)
     modes = [official_find_modes(m, eps=eps, rounds=split_rounds, check_values=False) for m in members]
     return official_cluster_modes(
         torch.cat(modes, 1),
@@ -132,3 +157,47 @@ def official_target(
         rounds=cluster_rounds,
         check_values=False,
     )
+
+
+def _target_device(
+    members: list[Tensor], disp: Tensor, eps: float, split_rounds: int, knobs: dict
+) -> Tensor:
+    """:func:`official_target` on the accelerator's schedule, for members of one dtype: per
+    row chunk (:data:`midas_loss.kernels.chunks.OFFICIAL_DEVICE_ELEMENTS` volume elements of all
+    members), one mode split of every member's pixels side by side, then their clustering.
+    The same float operations as the CPU schedule's code, so the same results.
+
+    Shape:
+        - members: M x (B, D, H, W)
+        - disp: (B, H, W)
+        - output: (B, rounds, 3, H, W)
+    """
+    batch, num_bins, height, width = members[0].shape
+    dtype, device = members[0].dtype, members[0].device
+    cdtype = compute_dtype(dtype)
+    rounds, count = knobs["rounds"], len(members)
+    num = count * split_rounds
+    out = torch.empty(batch, rounds, 3, height, width, dtype=dtype, device=device)
+    if out.numel() == 0:
+        return out
+    per_row = max(count * num_bins, device_cluster_work(num + 1, rounds)) * width
+    budget = chunks.budget_for(device, CHUNK_ELEMENTS, chunks.OFFICIAL_DEVICE_ELEMENTS)
+    power = sum_level_power(num + 1)
+    for bs, rs in chunks.chunk_slices(batch, height, per_row, budget):
+        parts = [m[bs, :, rs].transpose(0, 1) for m in members]  # (D, b, rows, W) each
+        _, nb, nr, _ = parts[0].shape
+        n = nb * nr * width
+        table = split_tables(num_bins, count * n, cdtype, device)
+        if dtype == cdtype:
+            torch.cat(parts, 1, out=table[2].view(num_bins, count * nb, nr, width))
+        else:
+            table[2].view(num_bins, count * nb, nr, width).copy_(torch.cat(parts, 1))
+        del parts
+        modes = split_device(table, eps, split_rounds).to(dtype).to(cdtype)  # (R, 3, M n)
+        del table
+        modes = modes.view(split_rounds, 3, count, n).permute(1, 2, 0, 3)  # points m * R + k
+        w, mu, b = modes.reshape(3, num, n).unbind(0)
+        label = disp[bs, rs].reshape(-1).to(cdtype)
+        res = cluster_device(w, mu, b, label, **knobs, power=power, levels=SUM_LEVELS)
+        out[bs, :, :, rs] = res.view(rounds, 3, nb, nr, width).permute(2, 0, 1, 3, 4)
+    return out
