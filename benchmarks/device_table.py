@@ -17,10 +17,17 @@ it prints one row per operation on the device:
   with numba, the path of ``--target-device cpu``), on torch's CPU threads;
 * the loss (``MixtureLaplacianCE``, forward + backward, batch ``--loss-batch``) and ``dme``.
 
+* with ``--device cpu``: ``MidasTarget(backend="torch")`` on the CPU's schedule and on the
+  accelerator's (``MIDAS_SCHEDULE=device``), beside the fused numba kernel (``MidasTarget()``).
+
 Columns: best-of-``--repeat`` time after a warm-up call, the ratio to the read pass, the extra
-peak device memory of one call above what was allocated before it (CUDA only), and the largest
-absolute difference from the same operation on the CPU (targets: between the rendered
-mixtures, since slot order may differ where two clusters tie).
+peak device memory of one call above what was allocated before it (CUDA only), the ATen
+operations of one call (each one or more kernel launches on a GPU; counted by
+``midas_loss.kernels.launches.OpCounter``) with its host syncs, and the largest absolute
+difference from the same operation on the CPU (targets: between the rendered mixtures, since
+slot order may differ where two clusters tie). On ``--device cpu`` the rows run under
+``MIDAS_SCHEDULE=device`` unless ``--cpu-schedule`` is given, so the counts are what a GPU
+would launch.
 """
 
 from __future__ import annotations
@@ -44,6 +51,7 @@ from midas_loss import (
     find_modes,
     render_mixture,
 )
+from midas_loss.kernels.launches import OpCounter
 
 D = 192
 
@@ -73,6 +81,13 @@ def measure(fn: Callable[[], object], device: torch.device, repeat: int) -> tupl
     return 1e3 * min(times), extra
 
 
+def count_ops(fn: Callable[[], object]) -> str:
+    """ATen operations (and host syncs) of one call of ``fn``."""
+    with OpCounter() as ops:
+        fn()
+    return f"{ops.total}/{ops.syncs}"
+
+
 def max_diff(a: torch.Tensor, b: torch.Tensor) -> float:
     """Largest absolute difference (inf when the shapes differ)."""
     a, b = a.detach().cpu().double(), b.detach().cpu().double()
@@ -94,11 +109,11 @@ def run_size(size: str, dev: torch.device, args: argparse.Namespace) -> None:
     g_members = [m.to(dev) for m in members]
     g_prob, g_disp = g_members[0], disp.to(dev)
     k = args.max_modes
-    rows: list[tuple[str, float, float, str]] = []
+    rows: list[tuple[str, float, float, str, str]] = []
 
     def row(name: str, fn: Callable[[], object], agreement: str) -> None:
         t, extra = measure(fn, dev, args.repeat)
-        rows.append((name, t, extra, agreement))
+        rows.append((name, t, extra, count_ops(fn), agreement))
 
     row("read pass", lambda: g_prob.sum(1), "")
     row(f"find_modes K={k}", lambda: find_modes(g_prob, max_modes=k, check_values=False),
@@ -113,7 +128,17 @@ def run_size(size: str, dev: torch.device, args: argparse.Namespace) -> None:
         row(name, lambda t=target: t(g_members, g_disp), f"{rendered_diff(target(g_members, g_disp), cpu_params):.1e}")
         if dev.type != "cpu":
             t_cpu, _ = measure(lambda t=target: t(members, disp), torch.device("cpu"), args.repeat)
-            rows.append((f"{name} on CPU", t_cpu, float("nan"), f"{torch.get_num_threads()} threads"))
+            rows.append((f"{name} on CPU", t_cpu, float("nan"), "-", f"{torch.get_num_threads()} threads"))
+    if dev.type == "cpu":
+        torch_target = MidasTarget(backend="torch")
+        with _schedule(""):
+            fused = MidasTarget(backend="numba")(members, disp)
+        for name, value in (("torch, device sched.", "device"), ("torch, CPU schedule", "")):
+            with _schedule(value):
+                row(name, lambda: torch_target(members, disp),
+                    f"{rendered_diff(torch_target(members, disp), fused):.1e}")
+        with _schedule(""):
+            row("numba fused", lambda: MidasTarget(backend="numba")(members, disp), "0.0e+00")
     params = MidasTarget(max_clusters=4)(g_members, g_disp)
     b = args.loss_batch
     logits = torch.randn(b, D, h, w, device=dev, requires_grad=True)
@@ -125,9 +150,29 @@ def run_size(size: str, dev: torch.device, args: argparse.Namespace) -> None:
         f"{max_diff(loss_fn(logits, params_b, disp_b), cpu_loss):.1e}")
     row("dme", lambda: dme(g_prob, check_values=False), f"{max_diff(dme(g_prob), dme(prob)):.1e}")
     read = rows[0][1]
-    for name, t, extra, agreement in rows:
+    for name, t, extra, ops, agreement in rows:
         mem = f"{extra:8.0f}" if extra == extra else f"{'-':>8}"
-        print(f"{size:>9} | {name:<22} | {t:9.1f} | {t / read:7.1f} | {mem} | {agreement}", flush=True)
+        print(f"{size:>9} | {name:<22} | {t:9.1f} | {t / read:7.1f} | {mem} | {ops:>10} | {agreement}", flush=True)
+
+
+class _schedule:
+    """Sets ``MIDAS_SCHEDULE`` inside a ``with`` block ("" unsets it), restoring it after."""
+
+    def __init__(self, value: str) -> None:
+        self.value = value
+
+    def __enter__(self) -> None:
+        self.old = os.environ.get("MIDAS_SCHEDULE")
+        if self.value:
+            os.environ["MIDAS_SCHEDULE"] = self.value
+        else:
+            os.environ.pop("MIDAS_SCHEDULE", None)
+
+    def __exit__(self, *exc: object) -> None:
+        if self.old is None:
+            os.environ.pop("MIDAS_SCHEDULE", None)
+        else:
+            os.environ["MIDAS_SCHEDULE"] = self.old
 
 
 def main() -> None:
@@ -138,12 +183,16 @@ def main() -> None:
     ap.add_argument("--max-modes", type=int, default=8)
     ap.add_argument("--loss-batch", type=int, default=4)
     ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--cpu-schedule", action="store_true", help="with --device cpu: the CPU's schedule, not the device's")
     args = ap.parse_args()
     dev = torch.device(args.device)
+    if dev.type == "cpu" and not args.cpu_schedule:
+        os.environ["MIDAS_SCHEDULE"] = "device"  # count what a GPU would launch
     name = torch.cuda.get_device_name(dev) if dev.type == "cuda" else "cpu"
     print(f"device {dev} ({name}), torch {torch.__version__}, D={D}, {args.members} float32 members, "
           f"best of {args.repeat}; CPU threads {torch.get_num_threads()}")
-    print(f"{'size':>9} | {'what':<22} | {'ms':>9} | {'x read':>7} | {'extra MB':>8} | largest difference from the CPU")
+    print(f"MIDAS_SCHEDULE={os.environ.get('MIDAS_SCHEDULE', '')!r}")
+    print(f"{'size':>9} | {'what':<22} | {'ms':>9} | {'x read':>7} | {'extra MB':>8} | {'ops/syncs':>10} | largest difference from the CPU")
     for size in args.sizes:
         run_size(size, dev, args)
 
