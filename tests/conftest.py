@@ -126,3 +126,16 @@ def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
         raise pytest.UsageError(f"conftest.LONG_FILES: no such test file {missing}")
     rank = {name: i for i, name in enumerate(LONG_FILES)}
     items.sort(key=lambda item: rank.get(item.path.name, len(LONG_FILES)))  # stable
+
+
+@pytest.fixture
+def device_schedule(monkeypatch: pytest.MonkeyPatch):
+    """``MIDAS_SCHEDULE=device`` and one torch thread for the test: the accelerator's path on
+    the CPU, every operation on this thread, so that an OpCounter sees what a GPU would launch."""
+    import torch
+
+    monkeypatch.setenv("MIDAS_SCHEDULE", "device")
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)

@@ -25,13 +25,7 @@ from _volumes import ensemble
 BUDGET = 3000
 
 
-@pytest.fixture(autouse=True)
-def _device_schedule(monkeypatch: pytest.MonkeyPatch):
-    monkeypatch.setenv("MIDAS_SCHEDULE", "device")
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("device_schedule")  # tests/conftest.py
 
 
 def count(members: list[torch.Tensor], disp: torch.Tensor, **kw) -> OpCounter:

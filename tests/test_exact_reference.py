@@ -29,6 +29,17 @@ SIZES = [(48, 1000), (96, 700), (192, 400)]
 DTYPES = [torch.float64, torch.float32]
 
 
+def at_scale(test):
+    """Every back-end (the device schedule too), both dtypes, every (D, pixels) of SIZES."""
+    for mark in (
+        pytest.mark.parametrize(("d", "n"), SIZES, ids=[f"D{d}" for d, _ in SIZES]),
+        pytest.mark.parametrize("dtype", DTYPES, ids=["float64", "float32"]),
+        pytest.mark.parametrize("backend", SCHEDULED_BACKENDS),
+    ):
+        test = mark(test)
+    return test
+
+
 def noisy_ensemble(m: int, d: int, n: int, dtype: torch.dtype) -> tuple[list[torch.Tensor], torch.Tensor]:
     """``m`` members (1, D, 1, n): a Laplacian surface near a shared disparity, a weaker second
     surface, and a noise floor whose bins are a few times eps (many one-bin tail modes), in
@@ -71,9 +82,7 @@ def compare_targets(members: list[torch.Tensor], label: torch.Tensor, out: torch
     return bad
 
 
-@pytest.mark.parametrize("backend", SCHEDULED_BACKENDS)
-@pytest.mark.parametrize("dtype", DTYPES, ids=["float64", "float32"])
-@pytest.mark.parametrize(("d", "n"), SIZES, ids=[f"D{d}" for d, _ in SIZES])
+@at_scale
 def test_paper_preset_equals_reference_on_every_pixel(
     d: int, n: int, dtype: torch.dtype, backend: str, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -85,9 +94,7 @@ def test_paper_preset_equals_reference_on_every_pixel(
     assert not bad, f"{len(bad)} of {n} pixels differ; first: {bad[:3]}"
 
 
-@pytest.mark.parametrize("backend", SCHEDULED_BACKENDS)
-@pytest.mark.parametrize("dtype", DTYPES, ids=["float64", "float32"])
-@pytest.mark.parametrize(("d", "n"), SIZES, ids=[f"D{d}" for d, _ in SIZES])
+@at_scale
 def test_find_modes_equals_reference_and_one_bin_modes_sit_on_their_bins(
     d: int, n: int, dtype: torch.dtype, backend: str, monkeypatch: pytest.MonkeyPatch
 ) -> None:
