@@ -100,6 +100,9 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=3)
     args = ap.parse_args()
     torch.set_num_threads(1)
+    from _machine import machine_line  # benchmarks/ is sys.path[0]
+
+    print(machine_line(1))
     h, w = args.size
     t0 = time.perf_counter()
     p32 = synthetic_target(h, w, args.bins)

@@ -90,8 +90,10 @@ def main() -> None:
         print(json.dumps(_child(*json.loads(args.child))))
         return
     import torch
+    from _machine import machine_line  # benchmarks/ is sys.path[0]
 
     torch.set_num_threads(args.threads)
+    print(machine_line(args.threads))
     with tempfile.TemporaryDirectory() as tmp:
         rows = []
         for i, size in enumerate(args.sizes):

@@ -23,7 +23,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import subprocess
 import sys
 import tempfile
@@ -80,8 +79,10 @@ def main() -> None:
     from midas_loss.kernels.compile import KERNELS
 
     kernels = list(KERNELS)
-    print(f"{platform.machine()} {platform.processor() or ''}, {os.cpu_count()} cores, one torch thread per "
-          f"child; torch {torch.__version__}, numba {numba.__version__}")
+    from _machine import machine_line  # benchmarks/ is sys.path[0]
+
+    print(machine_line("one torch thread per child"))
+    print(f"torch {torch.__version__}, numba {numba.__version__}")
     print(f"{'split':8} {'child':>18}  " + "  ".join(f"{k:>8}" for k in kernels) + f"  {'total':>7}  {'row wall':>8}")
     for split in args.split:
         wall, children = _row(split, kernels)

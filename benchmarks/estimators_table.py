@@ -114,6 +114,9 @@ def main() -> None:
     from bench_estimators import multimodal_volume
 
     torch.set_num_threads(args.threads)
+    from _machine import machine_line  # benchmarks/ is sys.path[0]
+
+    print(machine_line(args.threads))
     print(
         f"torch {torch.__version__}, {args.threads} thread(s); time: min over {args.repeats} "
         "interleaved rounds; peak: resident-set growth during one call (fresh process)"

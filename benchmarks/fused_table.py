@@ -32,7 +32,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import subprocess
 import sys
 import time
@@ -102,17 +101,6 @@ def _run(kind: str, h: int, w: int, args) -> dict:
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
-def _cpu() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown CPU"
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--sizes", nargs="+", default=["64x128", "128x256", "256x512"])
@@ -126,7 +114,9 @@ def main() -> None:
     if args.child:
         print(json.dumps(_child(*json.loads(args.child))))
         return
-    print(f"{platform.platform()}, {_cpu()}, {os.cpu_count()} CPUs; threads={args.threads}")
+    from _machine import machine_line  # benchmarks/ is sys.path[0]
+
+    print(machine_line(args.threads))
     print(f"D=192, 9 float32 members, B=1, best of {args.repeat} (release, torch: 1 call)")
     print(f"{'size':>9} | {'what':>14} | {'ms':>10} | {'cpu ms':>10} | {'extra MB':>9} | {'out MB':>7} | {'K':>3} | "
           f"{'x release':>9} | {'x read':>7} | {'x rel cpu':>9} | {'x rd cpu':>7}")

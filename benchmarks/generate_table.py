@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
 import re
 import resource
 import subprocess
@@ -118,9 +117,11 @@ def main() -> None:
             for x, y in zip(files["device"], files["cpu"], strict=True)
         )
 
+    from _machine import machine_line  # benchmarks/ is sys.path[0]
+
+    print(machine_line(f"{threads} member"))
     print(
-        f"machine: {platform.machine()} {platform.processor() or ''}, "
-        f"{os.cpu_count()} cores, torch {torch.__version__}, {threads} member thread(s); "
+        f"torch {torch.__version__}; "
         f"{a.images} toy images {a.height}x{a.width}, D={a.bins}, 3 TinyStereoNet members, "
         f"preset {a.preset}, one run each"
     )

@@ -111,6 +111,9 @@ def main() -> None:
         print(json.dumps(_child(*json.loads(args.child))))
         return
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    from _machine import machine_line  # benchmarks/ is sys.path[0]
+
+    print(machine_line(args.threads))
     print(
         f"B={args.batch}, K={args.modes}, D={args.bins}, device={args.device}, "
         f"threads={args.threads}, forward+backward, best of {args.repeat} "

@@ -128,6 +128,9 @@ def main() -> None:
     kinds += ["ours_target"] + (["fused_target"] if HAVE_NUMBA else [])
     if release_functions(args.release) is not None:
         kinds += ["release_split", "release_cluster", "release_target"]
+    from _machine import machine_line  # benchmarks/ is sys.path[0]
+
+    print(machine_line(args.threads))
     print(
         f"threads={args.threads}, repeat={args.repeat}, D=192, noisy volumes, 9 members for clustering"
     )

@@ -76,6 +76,9 @@ def main() -> None:
     if args.child:
         print(json.dumps(_child(*json.loads(args.child))))
         return
+    from _machine import machine_line  # benchmarks/ is sys.path[0]
+
+    print(machine_line(args.threads))
     print(f"D={args.bins}, threads={args.threads}, members={args.members}, best of {args.repeat}")
     print(
         f"{'size':>9} | {'backend':>7} | {'read pass':>9} | {'find_modes K=' + str(args.max_modes):>16} | "

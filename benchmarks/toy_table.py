@@ -148,6 +148,9 @@ def main() -> None:
     pairs = 60 if args.quick else 300
     steps = 4 if args.quick else 20
     size = ["--height", str(args.height), "--width", str(args.width)]
+    from _machine import machine_line  # benchmarks/ is sys.path[0]
+
+    print(machine_line(args.threads))
     print(
         f"toy world throughput, {args.height}x{args.width}, {os.cpu_count()} CPUs visible "
         f"(python {sys.version.split()[0]}), load average {os.getloadavg()[0]:.2f} at start"

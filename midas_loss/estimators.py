@@ -13,8 +13,20 @@ dtype unless ``dtype`` asks for another. Disparities are in bins. bfloat16 holds
 exactly only up to 256 (and float16 up to 2048), so for a large D and half-precision volumes
 pass ``dtype=torch.float32`` to keep the estimate's resolution.
 
-Validation of the volume's values (finite, non-negative) synchronises with the device once per
-call; pass ``check_values=False`` in a training loop to skip it.
+Validation of the volume's values (finite, non-negative; ``check_values=True``, the default)
+never lets bad input through silently, and costs:
+
+* on a CPU: one read of the volume and one host synchronisation, with a detailed message (how
+  many NaN/inf entries, the minimum) when it fails;
+* on the accelerator's schedule (CUDA, other devices, ``MIDAS_SCHEDULE=device``) and under
+  ``torch.compile``: five operations and no synchronisation
+  (:func:`midas_loss.core.checks.assert_volume_values`, ``torch._assert_async``). On CUDA a
+  failure is a device-side assertion naming the argument, reported at the next
+  synchronisation; it leaves the CUDA context unusable, so debug bad input on the CPU (or with
+  ``prob.cpu()``) for the detailed message. CPU tensors under ``MIDAS_SCHEDULE=device`` raise
+  the CPU's ``ValueError`` at once.
+
+``check_values=False`` skips the check (no operation at all).
 """
 
 from __future__ import annotations
@@ -22,8 +34,9 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from .core.checks import check_volume
+from .core.checks import assert_volume_values, check_volume, check_volume_values
 from .core.dtypes import compute_dtype
+from .core.schedule import device_schedule
 from .kernels.dme import dominant_modal_chunked
 
 __all__ = ["DME", "ArgmaxDisparity", "SoftArgmin", "argmax_disparity", "dme", "soft_argmin"]
@@ -35,9 +48,15 @@ def _check_dtype(dtype: torch.dtype | None) -> None:
 
 
 def _checked(prob: Tensor, check_values: bool, dtype: torch.dtype | None) -> Tensor:
-    """The validated volume (and ``dtype``) of an estimator call."""
-    prob = check_volume("prob", prob, check_values=check_values)
+    """The validated volume (and ``dtype``) of an estimator call (see the module's notes on what
+    ``check_values`` costs)."""
+    prob = check_volume("prob", prob, check_values=False)
     _check_dtype(dtype)
+    if check_values:
+        if torch.compiler.is_compiling() or device_schedule(prob.device):
+            assert_volume_values("prob", prob)
+        else:
+            check_volume_values("prob", prob)
     return prob
 
 
@@ -51,7 +70,8 @@ def soft_argmin(
 
     Args:
         prob: Probability volume, non-negative.
-        check_values: Check that ``prob`` is finite and non-negative (one device sync).
+        check_values: Check that ``prob`` is finite and non-negative (one host sync on a CPU,
+            none on the accelerator's schedule: see the module's notes).
         dtype: Output dtype; default the dtype of ``prob``.
 
     Returns:
@@ -148,7 +168,8 @@ class _Estimator(nn.Module):
     """Module form of an estimator function: holds its ``check_values`` and ``dtype``.
 
     Args:
-        check_values: Check that the volume is finite and non-negative (one device sync).
+        check_values: Check that the volume is finite and non-negative (see the module's
+            notes for the cost on each schedule).
         dtype: Output dtype; default the volume's dtype.
 
     Shape:

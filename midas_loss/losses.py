@@ -24,6 +24,12 @@ predictions the caller holds, and its work space is a few row chunks (``chunk_el
 :func:`midas_loss.mixture.default_chunk_elements`), never the (B, K, D, H, W) tensor. On CPU
 the chunks are spread over ``torch.get_num_threads()`` worker threads (see
 :func:`midas_loss.kernels.render.for_chunks`); the result does not depend on the thread count.
+On an accelerator (and under ``MIDAS_SCHEDULE=device``) a chunk is the whole work space of
+:data:`~midas_loss.kernels.chunks.RENDER_DEVICE_ELEMENTS` elements and costs a fixed number of
+operations (kernel launches): forward + backward of three heads is about 115 operations plus 34
+per further chunk, whatever H, W, D and K (:mod:`midas_loss.kernels.mixture_ce`). Under
+``torch.compile`` the loss is one differentiable expression that compiles with
+``fullgraph=True``.
 
 Numerics: computed in float32 (float64 for float64 inputs) whatever the prediction's dtype, so
 fp16 and bf16 predictions work; probabilities are clamped at ``torch.finfo(pred.dtype).tiny``
@@ -56,7 +62,7 @@ from .core.checks import (
 )
 from .core.dtypes import compute_dtype
 from .core.masks import valid_disparity
-from .kernels.mixture_ce import MixtureCE
+from .kernels.mixture_ce import mixture_ce
 from .kernels.render import mixture_coefficients
 from .mixture import MIN_SCALE, default_chunk_elements
 from .official import OFFICIAL_SUM_ATOL, official_loss_target
@@ -84,19 +90,14 @@ PCWNET_WEIGHTS: tuple[float, ...] = (0.5, 0.5, 0.5, 0.7, 1.0)
 REDUCTIONS: tuple[str, ...] = ("mean", "sum", "none")
 
 
-def _reduce(maps: Tensor, weights: list[float], valid: Tensor, reduction: str) -> Tensor:
-    """Combine the (N, B, H, W) CE maps with the per-output weights and reduce."""
-    # Python-float scaling: no host-to-device copy of the weights.
-    per_pixel = maps[0] * weights[0]
-    for i in range(1, len(weights)):
-        per_pixel = per_pixel + maps[i] * weights[i]
+def _reduce(per_pixel: Tensor, valid: Tensor, reduction: str) -> Tensor:
+    """Reduce the weighted (B, H, W) CE map (zero on invalid pixels)."""
     if reduction == "none":
         return per_pixel
     total = per_pixel.sum()
     if reduction == "sum":
         return total
-    count = valid.sum().to(maps.dtype).clamp_min(1.0)
-    return total / count
+    return total / valid.sum().to(per_pixel.dtype).clamp_min(1.0)
 
 
 def _paper_target(
@@ -208,17 +209,16 @@ def mixture_laplacian_ce(
     cdtype = compute_dtype(*(p.dtype for p in preds), target.dtype)
     with torch.no_grad():
         if preset == "official":
-            coeffs, valid = official_loss_target(target.detach(), disp, d, min_scale, cdtype)
+            coeffs, valid = official_loss_target(target, disp, d, min_scale, cdtype)
         else:
-            coeffs, valid = _paper_target(target.detach(), disp, d, min_scale, cdtype)
+            coeffs, valid = _paper_target(target, disp, d, min_scale, cdtype)
         if valid_mask is not None:
             valid = valid & valid_mask
     dense = target if target.dim() == 4 else None
-    mu_c, inv_b, log_c = coeffs if coeffs is not None else (None, None, None)
-    maps = MixtureCE.apply(
-        mu_c, inv_b, log_c, dense, valid, bool(from_logits), int(chunk_elements), d, cdtype, *preds
+    per_pixel = mixture_ce(
+        coeffs, dense, valid, wts, bool(from_logits), int(chunk_elements), d, cdtype, preds
     )
-    return _reduce(maps, wts, valid, reduction)
+    return _reduce(per_pixel, valid, reduction)
 
 
 def laplacian_ce(

@@ -5,6 +5,8 @@
 * Inside the package, a leading underscore means "used only inside this subpackage": no module
   imports a private name (or a private module) of another subpackage.
 * The library layers never import the application layers (``cli``, ``toy``, ``adapters``).
+* No import cycle between the package's modules, counting imports inside functions (they
+  hide a cycle, they do not remove it) and under ``TYPE_CHECKING``.
 * Modules stay small enough to read in one sitting.
 """
 
@@ -175,18 +177,19 @@ def test_cli_subcommands_flags_and_defaults_are_pinned() -> None:
     assert got == CLI_OPTIONS
 
 
-def _modules() -> list[Path]:
-    return sorted(p for p in PACKAGE.rglob("*.py") if "__pycache__" not in p.parts)
+def _modules(root: Path = PACKAGE) -> list[Path]:
+    return sorted(p for p in root.rglob("*.py") if "__pycache__" not in p.parts)
 
 
-def _module_name(path: Path) -> list[str]:
-    parts = ["midas_loss", *path.relative_to(PACKAGE).with_suffix("").parts]
+def _module_name(path: Path, root: Path = PACKAGE) -> list[str]:
+    parts = [root.name, *path.relative_to(root).with_suffix("").parts]
     return parts[:-1] if parts[-1] == "__init__" else parts
 
 
-def _imports(path: Path) -> list[tuple[list[str], str, int]]:
-    """(absolute module parts, imported name or "", line) of every midas_loss import."""
-    mod = _module_name(path)
+def _imports(path: Path, root: Path = PACKAGE) -> list[tuple[list[str], str, int]]:
+    """(absolute module parts, imported name or "", line) of every import of the package
+    ``root`` in ``path``, at any depth (module level, functions, ``TYPE_CHECKING`` blocks)."""
+    mod = _module_name(path, root)
     package = mod if path.name == "__init__.py" else mod[:-1]
     out = []
     for node in ast.walk(ast.parse(path.read_text(), str(path))):
@@ -194,14 +197,14 @@ def _imports(path: Path) -> list[tuple[list[str], str, int]]:
             if node.level:
                 base = package[: len(package) - (node.level - 1)]
                 target = base + (node.module.split(".") if node.module else [])
-            elif node.module and node.module.split(".")[0] == "midas_loss":
+            elif node.module and node.module.split(".")[0] == root.name:
                 target = node.module.split(".")
             else:
                 continue
             out.extend((target, alias.name, node.lineno) for alias in node.names)
         elif isinstance(node, ast.Import):
             for alias in node.names:
-                if alias.name.split(".")[0] == "midas_loss":
+                if alias.name.split(".")[0] == root.name:
                     out.append((alias.name.split("."), "", node.lineno))
     return out
 
@@ -246,6 +249,106 @@ def test_library_never_imports_applications() -> None:
                     f"{path.relative_to(PACKAGE.parent)}:{line} imports {'.'.join(target)}"
                 )
     assert not problems, "\n".join(problems)
+
+
+def _import_graph(root: Path = PACKAGE) -> dict[str, dict[str, str]]:
+    """Module -> {module it imports: "file:line" of the first such import}, over the modules of
+    the package ``root``. ``from X import Y`` imports the module ``X.Y`` when there is one, else
+    ``X``; a package is its ``__init__``. The parents a dotted import runs are not counted (every
+    module would import its package's ``__init__``)."""
+    names = {".".join(_module_name(p, root)): p for p in _modules(root)}
+    graph: dict[str, dict[str, str]] = {}
+    for name, path in names.items():
+        edges = graph.setdefault(name, {})
+        for target, imported, line in _imports(path, root):
+            dotted = ".".join(target)
+            to = f"{dotted}.{imported}" if f"{dotted}.{imported}" in names else dotted
+            if to in names and to != name:
+                edges.setdefault(to, f"{path.relative_to(root.parent)}:{line}")
+    return graph
+
+
+def _cycles(graph: dict[str, dict[str, str]]) -> list[list[str]]:
+    """The strongly connected components of more than one module (each is one or more import
+    cycles), members sorted, in sorted order (Tarjan's algorithm, iteratively)."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    on_stack: set[str] = set()
+    found = []
+    for start in sorted(graph):
+        if start in index:
+            continue
+        work = [(start, iter(sorted(graph[start])))]
+        index[start] = low[start] = len(index)
+        stack.append(start)
+        on_stack.add(start)
+        while work:
+            node, children = work[-1]
+            child = next(children, None)
+            if child is not None:
+                if child not in index:
+                    index[child] = low[child] = len(index)
+                    stack.append(child)
+                    on_stack.add(child)
+                    work.append((child, iter(sorted(graph[child]))))
+                elif child in on_stack:
+                    low[node] = min(low[node], index[child])
+                continue
+            work.pop()
+            if work:
+                low[work[-1][0]] = min(low[work[-1][0]], low[node])
+            if low[node] == index[node]:
+                component = []
+                while True:
+                    member = stack.pop()
+                    on_stack.discard(member)
+                    component.append(member)
+                    if member == node:
+                        break
+                if len(component) > 1:
+                    found.append(sorted(component))
+    return sorted(found)
+
+
+def _describe(graph: dict[str, dict[str, str]], cycle: list[str]) -> str:
+    inside = set(cycle)
+    edges = [f"  {a} -> {b} ({where})" for a in cycle for b, where in sorted(graph[a].items()) if b in inside]
+    return "import cycle among " + ", ".join(cycle) + ":\n" + "\n".join(edges)
+
+
+def test_no_import_cycles() -> None:
+    graph = _import_graph()
+    assert "midas_loss.kernels.runtime" in graph["midas_loss.kernels.compile"]  # the graph is read
+    problems = [_describe(graph, c) for c in _cycles(graph)]
+    assert not problems, "\n".join(problems)
+
+
+def test_the_cycle_check_sees_a_cycle_hidden_in_functions(tmp_path: Path) -> None:
+    """A constructed package: a cycle closed by imports inside a function and a method, one
+    through a package ``__init__``; a module that only imports into a cycle is not in it."""
+    pkg = tmp_path / "fakepkg"
+    (pkg / "sub").mkdir(parents=True)
+    files = {
+        "__init__.py": "",
+        "a.py": "from .b import f\n",
+        "b.py": "def f():\n    from . import a  # hidden in a function\n    return a\n",
+        "c.py": "import fakepkg.a\nfrom fakepkg.sub import d\n",  # imports into the cycles only
+        "sub/__init__.py": "from .d import g\n",
+        "sub/d.py": "class G:\n    def m(self):\n        from ..e import h\n",
+        "e.py": "from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n    from .sub import g\n",
+    }
+    for name, text in files.items():
+        (pkg / name).write_text(text)
+    graph = _import_graph(pkg)
+    assert graph["fakepkg.b"] == {"fakepkg.a": "fakepkg/b.py:2"}
+    assert _cycles(graph) == [
+        ["fakepkg.a", "fakepkg.b"],
+        ["fakepkg.e", "fakepkg.sub", "fakepkg.sub.d"],
+    ]
+    assert "fakepkg.b -> fakepkg.a (fakepkg/b.py:2)" in _describe(graph, ["fakepkg.a", "fakepkg.b"])
+    (pkg / "b.py").write_text("def f():\n    return 1\n")  # the cycle broken
+    assert _cycles(_import_graph(pkg)) == [["fakepkg.e", "fakepkg.sub", "fakepkg.sub.d"]]
 
 
 @pytest.mark.parametrize("path", _modules(), ids=lambda p: str(p.relative_to(PACKAGE)))

@@ -2,10 +2,15 @@
 
 Builds the sdist from a copy of the source tree and the wheel from the sdist (``pip wheel
 --no-deps --no-build-isolation``), checks that both hold the patch files byte for byte (the
-wheel every package too), installs the wheel (not editable) into a fresh
-``--system-site-packages`` venv, so torch is reused, and there applies, inspects and reverts
-the shipped patches on fake upstream checkouts without ``MIDAS_ADAPTERS_DIR``, and checks a
-target cache against a GwcNet training list with the installed ``check`` command.
+wheel every package too), installs the wheel (not editable) into a fresh venv that sees the
+packages of the interpreter running the tests (so torch is reused), and there applies, inspects
+and reverts the shipped patches on fake upstream checkouts without ``MIDAS_ADAPTERS_DIR``, and
+checks a target cache against a GwcNet training list with the installed ``check`` command.
+
+The fresh venv is not ``--system-site-packages``: run from a venv, that would inherit the *base*
+interpreter's site-packages, not the venv's, and miss a torch installed into the venv. It gets a
+``.pth`` file naming the site directories of the interpreter that made it instead (see
+:data:`MAKE_VENV`), whether that interpreter is a venv's or not.
 """
 
 from __future__ import annotations
@@ -30,6 +35,26 @@ from midas_loss.io import write_filelist
 ROOT = Path(__file__).resolve().parents[1]
 IGNORE = shutil.ignore_patterns(".git", "build", "dist", "*.egg-info", "__pycache__", ".*_cache", ".hypothesis",
                                 ".benchmarks", "out", "runs")
+
+#: Run by an interpreter with the new venv's folder as its argument: makes the venv (no pip, no
+#: system site-packages) and a ``.pth`` file in its site-packages naming every site directory on
+#: that interpreter's ``sys.path`` (its own, its base's if it inherits them, those its ``.pth``
+#: files add), after the venv's own; prints the venv's python and site-packages as JSON. Plain
+#: path lines: the ``.pth`` files in those folders (an editable install of the checkout) are
+#: not run, so the venv imports what is installed into it first and the rest from outside.
+MAKE_VENV = r"""
+import json, os, subprocess, sys, venv
+from pathlib import Path
+
+dest = Path(sys.argv[1])
+sites = [p for p in sys.path if Path(p).name in ("site-packages", "dist-packages") and Path(p).is_dir()]
+venv.create(dest, with_pip=False, symlinks=os.name != "nt")
+python = dest / ("Scripts/python.exe" if os.name == "nt" else "bin/python")
+purelib = subprocess.run([str(python), "-c", "import sysconfig; print(sysconfig.get_path('purelib'))"],
+                         capture_output=True, text=True, check=True).stdout.strip()
+Path(purelib, "_midas_outer_environment.pth").write_text("".join(p + "\n" for p in dict.fromkeys(sites)))
+print(json.dumps([str(python), purelib]))
+"""
 
 SCRIPT = r"""
 import contextlib, io, json, runpy, sys
@@ -72,6 +97,38 @@ def _run(cmd: list[str], cwd: Path, env: dict[str, str] | None = None) -> subpro
     return r
 
 
+def _make_venv(python: Path, dest: Path, env: dict[str, str]) -> tuple[Path, Path]:
+    """A venv at ``dest`` seeing what ``python`` sees (:data:`MAKE_VENV`): (its python, its
+    site-packages)."""
+    out = _run([str(python), "-c", MAKE_VENV, str(dest)], dest.parent, env).stdout
+    made, site = json.loads(out.splitlines()[-1])
+    return Path(made), Path(site)
+
+
+def _clean_env() -> dict[str, str]:
+    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "MIDAS_ADAPTERS_DIR")}
+    env["PIP_DISABLE_PIP_VERSION_CHECK"] = "1"
+    return env
+
+
+def test_a_venv_made_inside_a_venv_sees_the_packages_of_the_outer_one(tmp_path: Path) -> None:
+    """The user's setup: torch installed into a venv, the tests run by that venv's python."""
+    env = _clean_env()
+    outer, outer_site = _make_venv(Path(sys.executable), tmp_path / "outer", env)
+    # a package that only the outer venv holds, as torch is when the base interpreter has none
+    (outer_site / "midas_only_in_outer.py").write_text("WHERE = 'outer'\n")
+    inner, inner_site = _make_venv(outer, tmp_path / "inner", env)
+    probe = (
+        "import json, sys, importlib.util, midas_only_in_outer as m; "
+        "print(json.dumps([m.WHERE, sys.prefix, importlib.util.find_spec('torch') is not None]))"
+    )
+    where, prefix, torch_found = json.loads(_run([str(inner), "-c", probe], tmp_path, env).stdout)
+    assert where == "outer"
+    assert Path(prefix).resolve() == (tmp_path / "inner").resolve()  # pip installs into it
+    assert torch_found  # through the outer venv, from the interpreter running these tests
+    assert inner_site.resolve().is_relative_to((tmp_path / "inner").resolve())
+
+
 def _packages(names: list[str]) -> set[str]:
     return {str(Path(n).parent).replace("/", ".") for n in names if n.endswith("/__init__.py")}
 
@@ -82,8 +139,7 @@ def test_wheel_ships_the_patches_and_applies_them(tmp_path: Path) -> None:
             pytest.skip(f"{mod} is not available, so the wheel cannot be built and installed here")
     src, dist = tmp_path / "src", tmp_path / "dist"
     shutil.copytree(ROOT, src, ignore=IGNORE)
-    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "MIDAS_ADAPTERS_DIR")}
-    env["PIP_DISABLE_PIP_VERSION_CHECK"] = "1"
+    env = _clean_env()
     # the sdist, then the wheel built from it (as `python -m build` and `pip install <sdist>` do):
     # the wheel of a checkout holds the same files whenever the sdist holds every file it needs
     _run([sys.executable, "-c", f"from setuptools import build_meta; build_meta.build_sdist({str(dist)!r})"], src, env)
@@ -106,9 +162,7 @@ def test_wheel_ships_the_patches_and_applies_them(tmp_path: Path) -> None:
     assert _packages(names) == source  # the explicit package list of pyproject.toml names them all
 
     venv = tmp_path / "venv"
-    _run([sys.executable, "-m", "venv", "--without-pip", "--system-site-packages", str(venv)], tmp_path, env)
-    python = venv / ("Scripts/python.exe" if os.name == "nt" else "bin/python")
-    # the venv sees the outer pip (and torch) through --system-site-packages
+    python, _ = _make_venv(Path(sys.executable), venv, env)  # it sees this pip and torch
     _run([str(python), "-m", "pip", "install", "--no-deps", "--no-index", "--ignore-installed", "-q", str(wheel)],
          tmp_path, env)
 

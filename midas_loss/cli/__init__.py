@@ -9,7 +9,8 @@ Subcommands, one module each:
   ETH3D (the paper's Table 1).
 * ``demo`` (:mod:`.demo`): the CPU mini-reproduction.
 
-The options they share are defined once in :mod:`.options`.
+Each module describes its subcommand as an :class:`.options.Subcommand` (name, help, options,
+run), added here the same way; the options they share are defined once in :mod:`.options`.
 """
 
 from __future__ import annotations
@@ -23,10 +24,9 @@ __all__ = ["build_parser", "main"]
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``midas-loss``; each subcommand's ``func`` default runs it."""
     from .._version import __version__
-    from .demo import add_arguments as add_demo_arguments
-    from .demo import run_from_args
-    from .evaluate import add_evaluate_parser
-    from .generate import add_generate_parser
+    from .demo import DEMO
+    from .evaluate import EVALUATE
+    from .generate import GENERATE
 
     parser = argparse.ArgumentParser(
         prog="midas-loss",
@@ -34,15 +34,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action="version", version=f"midas-loss {__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
-    add_generate_parser(sub)
-    add_evaluate_parser(sub)
-    demo = sub.add_parser(
-        "demo",
-        help="the CPU mini-reproduction (ensemble, targets, students, Motorcycle)",
-        description="MIDAS at toy scale on a CPU; see docs/mini_pipeline.md.",
-    )
-    add_demo_arguments(demo)
-    demo.set_defaults(func=run_from_args)
+    for command in (GENERATE, EVALUATE, DEMO):  # one module each, added the same way
+        command.add_to(sub)
     return parser
 
 

@@ -18,9 +18,10 @@ from typing import Any
 
 from ..toy.config import LABELS, PRESETS, DemoConfig
 from ..toy.pipeline import run_pipeline
-from .options import add_shared_options
+from .generate import main as generate_main
+from .options import Subcommand, add_shared_options
 
-__all__ = ["add_arguments", "config_from_args", "main", "run_from_args"]
+__all__ = ["DEMO", "add_arguments", "config_from_args", "main", "run_from_args"]
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
@@ -135,8 +136,18 @@ def run_from_args(args: argparse.Namespace, argv: Sequence[str] | None = None) -
     name = Path(sys.argv[0]).name if sys.argv and sys.argv[0] else "midas-loss"
     prog = "python -m midas_loss" if name == "__main__.py" else name
     rest = list(sys.argv[1:] if argv is None else argv)
-    run_pipeline(cfg, dry_run=args.dry_run, command=shlex.join([prog, *rest]))
+    # the targets through midas-loss generate's entry point (the toy does not import the cli)
+    run_pipeline(cfg, dry_run=args.dry_run, command=shlex.join([prog, *rest]), generate=generate_main)
     return 0
+
+
+DEMO = Subcommand(
+    "demo",
+    help="the CPU mini-reproduction (ensemble, targets, students, Motorcycle)",
+    description="MIDAS at toy scale on a CPU; see docs/mini_pipeline.md.",
+    add_arguments=add_arguments,
+    run=run_from_args,
+)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

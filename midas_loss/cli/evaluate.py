@@ -13,28 +13,18 @@ from ..datasets import DATASETS, REGIONS
 from ..offline.ensemble import load_models
 from ..offline.evaluate import evaluate
 from ..offline.inference import ESTIMATORS
-from .options import add_shared_options
+from .options import Subcommand, add_shared_options
 
-__all__ = ["add_evaluate_parser", "run_evaluate"]
+__all__ = ["EVALUATE", "add_arguments", "add_evaluate_parser", "run_evaluate"]
 
 
 def add_evaluate_parser(subparsers: Any) -> argparse.ArgumentParser:
-    """Add the ``evaluate`` subcommand to a ``midas-loss`` subparsers object.
+    """Add ``evaluate`` to a ``midas-loss`` subparsers object; returns its parser."""
+    return EVALUATE.add_to(subparsers)
 
-    Args:
-        subparsers: The object returned by ``ArgumentParser.add_subparsers``.
 
-    Returns:
-        The subcommand's parser (its ``func`` default is :func:`run_evaluate`).
-    """
-    p = subparsers.add_parser(
-        "evaluate",
-        help="cross-domain evaluation on KITTI 2015/2012, Middlebury and ETH3D",
-        description="Evaluate models on the training sets of the cross-domain benchmarks "
-        "(the paper's Table 1): EPE, the data set's bad-pixel rate (KITTI >3px, Middlebury "
-        ">2px at half resolution, ETH3D >1px) and D1 for KITTI; a mean-rank column with "
-        "several models.",
-    )
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """Add ``evaluate``'s options to its parser ``p``."""
     p.add_argument(
         "--model",
         action="append",
@@ -114,8 +104,6 @@ def add_evaluate_parser(subparsers: Any) -> argparse.ArgumentParser:
         "--json", default=None, metavar="FILE", help="also write JSON here ('-': stdout)"
     )
     add_shared_options(r, "no-progress")
-    p.set_defaults(func=run_evaluate)
-    return p
 
 
 def run_evaluate(args: argparse.Namespace) -> int:
@@ -167,3 +155,15 @@ def run_evaluate(args: argparse.Namespace) -> int:
             with open(args.json, "w", encoding="utf-8") as f:
                 f.write(text + "\n")
     return 0
+
+
+EVALUATE = Subcommand(
+    "evaluate",
+    help="cross-domain evaluation on KITTI 2015/2012, Middlebury and ETH3D",
+    description="Evaluate models on the training sets of the cross-domain benchmarks "
+    "(the paper's Table 1): EPE, the data set's bad-pixel rate (KITTI >3px, Middlebury "
+    ">2px at half resolution, ETH3D >1px) and D1 for KITTI; a mean-rank column with "
+    "several models.",
+    add_arguments=add_arguments,
+    run=run_evaluate,
+)

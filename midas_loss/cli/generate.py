@@ -8,12 +8,13 @@ from __future__ import annotations
 
 import argparse
 import sys
+from collections.abc import Sequence
 from typing import Any
 
 from ..offline.generate import generate_targets
-from .options import add_shared_options
+from .options import Subcommand, add_shared_options
 
-__all__ = ["add_generate_parser", "run_generate", "target_kwargs"]
+__all__ = ["GENERATE", "add_arguments", "add_generate_parser", "main", "run_generate", "target_kwargs"]
 
 
 def _optional_int(text: str) -> int | None:
@@ -26,21 +27,12 @@ def _optional_int(text: str) -> int | None:
 
 
 def add_generate_parser(subparsers: Any) -> argparse.ArgumentParser:
-    """Add the ``generate`` subcommand to a ``midas-loss`` subparsers object.
+    """Add ``generate`` to a ``midas-loss`` subparsers object; returns its parser."""
+    return GENERATE.add_to(subparsers)
 
-    Args:
-        subparsers: The object returned by ``ArgumentParser.add_subparsers``.
 
-    Returns:
-        The subcommand's parser (its ``func`` default is :func:`run_generate`).
-    """
-    g = subparsers.add_parser(
-        "generate",
-        help="generate and cache MIDAS targets for a file list",
-        description="Run every pair of --list through the ensemble, build the MIDAS target "
-        "(mode parameters (K, 3, H, W)) and cache it per image under --out. Resumable; shard "
-        "with torchrun --nproc_per_node=N -m midas_loss generate ...",
-    )
+def add_arguments(g: argparse.ArgumentParser) -> None:
+    """Add ``generate``'s options to its parser ``g``."""
     g.add_argument(
         "--list",
         required=True,
@@ -123,8 +115,6 @@ def add_generate_parser(subparsers: Any) -> argparse.ArgumentParser:
         "else one per 4 cores, at most 4; 0: on the CPU in the main process)",
     )
     add_shared_options(r, "no-progress")
-    g.set_defaults(func=run_generate)
-    return g
 
 
 def target_kwargs(args: argparse.Namespace) -> dict[str, Any]:
@@ -169,3 +159,24 @@ def run_generate(args: argparse.Namespace) -> int:
         print(f"midas-loss generate: error: {e}", file=sys.stderr)
         return 2
     return 1 if summary.failed else 0
+
+
+GENERATE = Subcommand(
+    "generate",
+    help="generate and cache MIDAS targets for a file list",
+    description="Run every pair of --list through the ensemble, build the MIDAS target "
+    "(mode parameters (K, 3, H, W)) and cache it per image under --out. Resumable; shard "
+    "with torchrun --nproc_per_node=N -m midas_loss generate ...",
+    add_arguments=add_arguments,
+    run=run_generate,
+)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``midas-loss generate ARGV`` (what the toy pipeline runs in its own process); returns
+    the exit status.
+
+    Args:
+        argv: The arguments after ``generate`` (default: this process's ``sys.argv[1:]``).
+    """
+    return GENERATE.main(sys.argv[1:] if argv is None else argv)

@@ -1,4 +1,5 @@
-"""The options that several ``midas-loss`` subcommands share, defined once.
+"""The options that several ``midas-loss`` subcommands share, defined once, and the one way a
+subcommand is added (:class:`Subcommand`).
 
 ``--pad-to``, ``--precision``, ``--normalize``, ``--device`` and ``--limit`` (generate,
 evaluate), ``--dry-run`` (generate, demo) and ``--no-progress`` (all three) have the same
@@ -8,12 +9,14 @@ type, choices and default everywhere; a subcommand may word the help for its own
 from __future__ import annotations
 
 import argparse
+import dataclasses
+from collections.abc import Callable, Sequence
 from typing import Any, get_args
 
 from ..io.images import Normalize
 from ..offline.inference import PRECISIONS
 
-__all__ = ["SHARED_OPTIONS", "add_shared_options"]
+__all__ = ["SHARED_OPTIONS", "Subcommand", "add_shared_options"]
 
 #: Option name (without ``--``) -> ``add_argument`` keywords, the default help included.
 SHARED_OPTIONS: dict[str, dict[str, Any]] = {
@@ -59,3 +62,38 @@ def add_shared_options(
         if key in helps:
             kw["help"] = helps[key]
         parser.add_argument(f"--{name}", **kw)
+
+
+@dataclasses.dataclass(frozen=True)
+class Subcommand:
+    """A ``midas-loss`` subcommand, added to the command line one way for all of them.
+
+    Attributes:
+        name: The subcommand.
+        help: Its line in ``midas-loss --help``.
+        description: The text of ``midas-loss NAME --help``.
+        add_arguments: Adds its options to its parser.
+        run: Runs it from the parsed arguments; returns the exit status.
+    """
+
+    name: str
+    help: str
+    description: str
+    add_arguments: Callable[[argparse.ArgumentParser], object]
+    run: Callable[[argparse.Namespace], int]
+
+    def add_to(self, subparsers: Any) -> argparse.ArgumentParser:
+        """Add the subcommand to the object ``ArgumentParser.add_subparsers`` returned; its
+        ``func`` default is :attr:`run` (what :func:`midas_loss.cli.main` calls). Returns its
+        parser."""
+        parser = subparsers.add_parser(self.name, help=self.help, description=self.description)
+        self.add_arguments(parser)
+        parser.set_defaults(func=self.run)
+        return parser
+
+    def main(self, argv: Sequence[str]) -> int:
+        """``midas-loss NAME ARGV`` (``argv``: the arguments after the name) with only this
+        subcommand's parser; returns the exit status."""
+        parser = argparse.ArgumentParser(prog="midas-loss")
+        self.add_to(parser.add_subparsers(dest="command", required=True))
+        return self.run(parser.parse_args([self.name, *argv]))

@@ -60,12 +60,15 @@ RENDER_CPU_ELEMENTS: int = 1 << 21
 #: Rendering and the fused mixture CE on accelerators: (B, K, D, rows, W) elements; for the
 #: fused CE the chunk's whole work space, (K + 2) B D rows W elements (1 GiB in float32).
 #: 540x960 with D = 192 and K = 4 modes takes 5 chunks at B = 2, 3 at B = 1; 256x512 at B = 2
-#: takes 2 (docs/performance.md, "Launches on the device schedule").
+#: takes 2 (docs/performance.md, "Launches on the device schedule"). Each further chunk costs
+#: 34 launches (three heads of logits); lower it at run time on a device with less free memory.
 RENDER_DEVICE_ELEMENTS: int = 1 << 28
 #: DME on CPU: volume elements of one chunk (its ~20 passes then run from cache).
 DME_CPU_ELEMENTS: int = 1 << 20
-#: DME on accelerators: volume elements of one chunk (caps the temporaries' memory, about 12
-#: bytes per element: 3 GiB). One chunk up to B = 2 at 540x960 with D = 192.
+#: DME on accelerators: volume elements of one chunk (caps the temporaries' memory: about 16
+#: bytes per element at the peak, the float64 blur and its padded input, so about 4.3 GB; 3.2 GB
+#: for 540x960 at B = 2 and D = 192, which is one chunk). Each further chunk costs about 95
+#: launches; lower it at run time on a device with less free memory.
 DME_DEVICE_ELEMENTS: int = 1 << 28
 
 

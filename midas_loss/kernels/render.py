@@ -3,9 +3,13 @@
 The machinery behind :func:`midas_loss.mixture.render_mixture` and the fused mixture CE
 (:mod:`midas_loss.kernels.mixture_ce`): the closed-form log normaliser of one discrete Laplacian
 (:func:`log_normalizer_inside`), the per-slot coefficients (:func:`mixture_coefficients`), the
-reusable work space (:class:`Workspace`), one row chunk's rendering (:func:`render_rows`) and the
-row-chunk runner that spreads chunks over worker threads on CPU (:func:`for_chunks`). The
-numerics are described in :mod:`midas_loss.mixture`.
+reusable work space (:class:`Workspace`), one row chunk's rendering (:func:`render_rows`, or
+:func:`render_chunk` on the accelerator's schedule) and the row-chunk runner that spreads chunks
+over worker threads on CPU (:func:`for_chunks`). The numerics are described in
+:mod:`midas_loss.mixture`.
+
+Every function here dispatches a fixed number of operations (kernel launches on an accelerator)
+whatever the sizes: the coefficients about 40, a chunk's rendering 6.
 """
 
 from __future__ import annotations
@@ -25,14 +29,17 @@ from . import chunks
 __all__ = [
     "Workspace",
     "active_slots",
+    "bin_grid",
     "default_chunk_elements",
     "exp_floor",
     "for_chunks",
     "log1mexp",
     "log_normalizer_inside",
     "mixture_coefficients",
+    "render_chunk",
     "render_rows",
     "render_rows_per_chunk",
+    "slot_channels",
 ]
 
 
@@ -49,7 +56,7 @@ def log1mexp(x: Tensor) -> Tensor:
         - x: any
         - output: same as ``x``
     """
-    return torch.log(-torch.expm1(-x.clamp_max(50.0)))
+    return x.clamp_max(50.0).neg_().expm1_().neg_().log_()
 
 
 def log_normalizer_inside(mu_c: Tensor, inv_b: Tensor, num_bins: int) -> Tensor:
@@ -59,31 +66,47 @@ def log_normalizer_inside(mu_c: Tensor, inv_b: Tensor, num_bins: int) -> Tensor:
     ``mu_c`` (``f = mu_c - m``), bins ``m+1..D-1`` (``D-1-m``) at ``1-f, 2-f, ..`` right of it::
 
         Z = e^{-f/b} (1 - r^{m+1}) / (1 - r) + e^{-(1-f)/b} (1 - r^{D-1-m}) / (1 - r),  r = e^{-1/b}
+
+    The three ``log(1 - r^n)`` are taken in one pass over a stacked tensor (21 operations in
+    all: what an accelerator launches does not depend on the sizes).
     """
     m = torch.floor(mu_c)
     f = mu_c - m
-    n_left = m + 1.0
-    n_right = (num_bins - 1.0) - m
-    log_den = log1mexp(inv_b)
-    log_left = -f * inv_b + log1mexp(n_left * inv_b) - log_den
+    n_left, n_right = (m + 1.0) * inv_b, ((num_bins - 1.0) - m) * inv_b
+    if inv_b.shape != n_left.shape:  # mu_c and inv_b broadcast (shapes only)
+        inv_b = inv_b.expand_as(n_left)
+    n_inv_b = torch.stack((inv_b, n_left, n_right))
+    log_den, log_n_left, log_n_right = log1mexp(n_inv_b).unbind(0)
+    log_left = (log_n_left - f * inv_b) - log_den
     # n_right = 0 (mu_c in [D-1, D)) gives log(0) = -inf, an empty right half.
-    log_right = -(1.0 - f) * inv_b + log1mexp(n_right * inv_b) - log_den
+    log_right = (log_n_right - (1.0 - f) * inv_b) - log_den
     return torch.logaddexp(log_left, log_right)
+
+
+def slot_channels(params: Tensor, dtype: torch.dtype) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """The channels (w, mu, b) in ``dtype`` with NaN and infinities replaced by 0, and the mask
+    of the inactive slots (B, K, H, W): ``w <= 0`` or a channel not finite.
+
+    Four element-wise operations and a reduction over the channels, whatever the sizes (a
+    finite value is the one that ``nan_to_num`` leaves unchanged).
+    """
+    p = params.to(dtype)
+    q = p.nan_to_num(0.0, 0.0, 0.0)
+    w, mu, b = q.unbind(2)
+    inactive = torch.ne(q, p).any(2)
+    inactive |= w <= 0
+    return w, mu, b, inactive
 
 
 def active_slots(params: Tensor, dtype: torch.dtype) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """Split params into (w, mu, b) in ``dtype``, with inactive slots set to (0, 0, 1); also
     return the activity mask (B, K, H, W)."""
-    p = params.to(dtype)
-    w, mu, b = p[:, :, 0], p[:, :, 1], p[:, :, 2]
-    active = (w > 0) & torch.isfinite(w) & torch.isfinite(mu) & torch.isfinite(b)
-    zero = torch.zeros((), dtype=dtype, device=p.device)
-    one = torch.ones((), dtype=dtype, device=p.device)
+    w, mu, b, inactive = slot_channels(params, dtype)
     return (
-        torch.where(active, w, zero),
-        torch.where(active, mu, zero),
-        torch.where(active, b, one),
-        active,
+        w.masked_fill(inactive, 0.0),
+        mu.masked_fill(inactive, 0.0),
+        b.masked_fill(inactive, 1.0),
+        ~inactive,
     )
 
 
@@ -93,23 +116,33 @@ def mixture_coefficients(
     min_scale: float,
     dtype: torch.dtype,
     normalizer: Tensor | None = None,
+    *,
+    norm_range: tuple[float, float] | None = None,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """Per-slot rendering coefficients, each (B, K, H, W) in ``dtype``.
 
     Returns ``(mu_c, inv_b, log_c, total)`` such that the rendered mixture is
     ``sum_k exp(log_c_k - |d - mu_c_k| * inv_b_k)``, with ``log_c_k = log(w_k / N) - log Z_k``
-    (``-inf`` for inactive slots) and ``N`` the pixel's ``normalizer`` (default: the total active
-    weight ``total``, shape (B, H, W), so the mixture sums to 1 where ``total > 0``).
+    (``-inf`` for inactive slots, whose ``mu_c`` and ``inv_b`` are only finite) and ``N`` the
+    pixel's normaliser: ``normalizer`` (positive wherever a slot is active), or the total active
+    weight ``total`` (shape (B, H, W)) clamped to ``norm_range`` when given, else ``total``
+    itself (the mixture then sums to 1 where ``total > 0``).
+
+    About 40 operations whatever the sizes (:func:`log_normalizer_inside` is half of them).
     """
-    w, mu, b, active = active_slots(params, dtype)
+    w, mu, b, inactive = slot_channels(params, dtype)
+    w = w.masked_fill(inactive, 0.0)
     total = w.sum(1)
-    norm = total if normalizer is None else normalizer.to(dtype)
-    inv_b = 1.0 / b.clamp_min(min_scale)
+    if normalizer is not None:
+        norm = normalizer.to(dtype)
+    else:
+        norm = total if norm_range is None else total.clamp(*norm_range)
+    inv_b = b.clamp_min(min_scale).reciprocal_()
     mu_c = mu.clamp(0.0, num_bins - 1.0)
     log_z = log_normalizer_inside(mu_c, inv_b, num_bins)
     tiny = torch.finfo(dtype).tiny
     log_w = torch.log(w.clamp_min(tiny)) - torch.log(norm.clamp_min(tiny)).unsqueeze(1)
-    log_c = torch.where(active & (norm > 0).unsqueeze(1), log_w - log_z, float("-inf"))
+    log_c = torch.sub(log_w, log_z, out=log_w).masked_fill_(inactive, float("-inf"))
     return mu_c, inv_b, log_c, total
 
 
@@ -183,6 +216,29 @@ def render_rows(
     torch.addcmul(log_c, scratch, inv_b, value=-1.0, out=scratch)
     scratch.clamp_min_(exp_floor(scratch.dtype)).exp_()
     return torch.sum(scratch, dim=1, out=out)
+
+
+def render_chunk(mu_c: Tensor, inv_b: Tensor, log_c: Tensor, grid: Tensor) -> Tensor:
+    """Render coefficient rows already unsqueezed at dim 2 into a new (B, D, h, W) tensor.
+
+    The arithmetic of :func:`render_rows` (so the values are the same to the bit) in six
+    operations, with a fresh (B, K, D, h, W) scratch: the accelerator's schedule, whose caching
+    allocator makes reusing a work space pointless.
+
+    Shape:
+        - mu_c, inv_b, log_c: (B, K, 1, h, W)
+        - grid: (1, 1, D, 1, 1), ``arange(D)``
+        - output: (B, D, h, W)
+    """
+    scratch = torch.sub(grid, mu_c)
+    scratch.abs_()
+    torch.addcmul(log_c, scratch, inv_b, value=-1.0, out=scratch)
+    return scratch.clamp_min_(exp_floor(scratch.dtype)).exp_().sum(1)
+
+
+def bin_grid(num_bins: int, dtype: torch.dtype, device: torch.device) -> Tensor:
+    """``arange(D)`` shaped (1, 1, D, 1, 1), the bins :func:`render_rows` renders at."""
+    return torch.arange(num_bins, dtype=dtype, device=device).view(1, 1, num_bins, 1, 1)
 
 
 def default_chunk_elements(device: torch.device) -> int:

@@ -169,7 +169,8 @@ def njit(**options: Any) -> Callable[[Callable[..., Any]], Callable[..., Any]]:
 
     Kernels copy arrays element by element, never by slice assignment (``a[i, :] = b[j, :]``):
     that compiles numba's shape-mismatch error message, several seconds in every process
-    that compiles a kernel.
+    that compiles a kernel. (:mod:`.lists`, which this module imports, applies the same
+    options itself.)
     """
     return _required_numba().njit(cache=True, nogil=True, **options)
 

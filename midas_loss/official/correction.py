@@ -11,6 +11,7 @@ import torch
 from torch import Tensor
 
 from ..core.checks import check_disparity, check_number, check_params
+from ..core.dtypes import compute_dtype
 
 __all__ = ["official_label_correction"]
 
@@ -65,14 +66,18 @@ def official_label_correction(
         centre = (low + high) / 2
     else:
         centre = check_number("label_scale", label_scale, minimum=0.0, strict_min=True)
-    out = params.clone()
-    w0 = params[:, 0, 0]
+    w0, _, b0 = params[:, 0].unbind(1)
     others = params[:, 1:, 0].sum(1)
-    finite = torch.isfinite(disp)
-    out[:, 0, 0] = torch.where(finite, torch.maximum(w0, others), torch.zeros_like(w0))
-    out[:, 0, 1] = torch.where(finite, disp.to(params.dtype), torch.zeros_like(w0))
-    b0 = params[:, 0, 2]
-    acc = torch.promote_types(b0.dtype, torch.float32)
+    missing = (disp.abs() < float("inf")).logical_not_()  # NaN or infinite
+    acc = compute_dtype(b0.dtype)  # float32 or wider
     b0_mean = b0.to(acc).mean() if b0.numel() else b0.new_zeros((), dtype=acc)
-    out[:, 0, 2] = (b0.to(acc) - b0_mean + centre).clamp(low, high).to(params.dtype)
-    return out
+    slot0 = torch.stack(
+        (
+            torch.maximum(w0, others).masked_fill_(missing, 0.0),
+            disp.to(params.dtype).masked_fill(missing, 0.0),
+            (b0.to(acc) - b0_mean + centre).clamp(low, high).to(params.dtype),
+        ),
+        1,
+    )
+    # A new tensor: slot 0 replaced, the other slots copied (about 20 operations in all).
+    return torch.cat((slot0.unsqueeze(1), params[:, 1:]), 1)

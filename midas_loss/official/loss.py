@@ -10,6 +10,8 @@ used as given (no correction) under the same rule.
 
 from __future__ import annotations
 
+import struct
+
 import torch
 from torch import Tensor
 
@@ -26,16 +28,31 @@ _SUM_RTOL = 1e-5  # torch.isclose's default, which the release uses
 NORM_RANGE: tuple[float, float] = (1e-3, 1e3)
 
 
+def _allowed_error(dtype: torch.dtype) -> float:
+    """``atol + rtol * |1|`` rounded as ``torch.isclose`` computes it in ``dtype`` (float32 or
+    float64), as a Python number that converts to that dtype exactly."""
+    if dtype == torch.float64:
+        return OFFICIAL_SUM_ATOL + _SUM_RTOL
+
+    def f32(x: float) -> float:
+        return struct.unpack("f", struct.pack("f", x))[0]
+
+    return f32(f32(OFFICIAL_SUM_ATOL) + f32(_SUM_RTOL))
+
+
 def official_sum_ok(total: Tensor) -> Tensor:
     """The release's ``isclose(target.sum(D), 1, atol=1e-3)`` for a mixture of total weight
     ``total``, which the release divides by ``total.clamp(1e-3, 1e3)``. Internal API.
 
+    ``torch.isclose`` against 1 is ``|s - 1| <= atol + rtol`` (false for NaN and infinities),
+    written out here in three operations instead of its ten.
+
     Shape:
-        - total: any
+        - total: any, float32 or float64
         - output: same as ``total``
     """
     s = total / total.clamp(*NORM_RANGE)
-    return torch.isclose(s, torch.ones_like(s), rtol=_SUM_RTOL, atol=OFFICIAL_SUM_ATOL)
+    return (s - 1.0).abs_() <= _allowed_error(s.dtype)
 
 
 def official_loss_target(
@@ -61,9 +78,9 @@ def official_loss_target(
     """
     if target.dim() == 5:
         params = official_label_correction(target.to(dtype), disp)
-        total = mixture_coefficients(params, num_bins, min_scale, dtype)[3]
-        norm = total.clamp(*NORM_RANGE)
-        mu_c, inv_b, log_c, _ = mixture_coefficients(params, num_bins, min_scale, dtype, norm)
+        mu_c, inv_b, log_c, total = mixture_coefficients(
+            params, num_bins, min_scale, dtype, norm_range=NORM_RANGE
+        )
         coeffs: tuple[Tensor, Tensor, Tensor] | None = (mu_c, inv_b, log_c)
         has_target = official_sum_ok(total)
     else:

@@ -32,22 +32,40 @@ from typing import Any
 
 from .config import midas_config
 from .trainers import cpu_process, register
-from .upstream import add_to_path, check_checkout, stub_optional_models
+from .upstream import PINNED_COMMIT, add_to_path, check_checkout, stub_optional_models
 
 __all__ = ["build_parser", "load_entry_point", "main", "prepare"]
 
 
+_EPILOG = f"""\
+Every other argument goes to OpenStereo's tools/train.py: its config file (--cfg_file CFG,
+required; a MIDAS: section turns MIDAS on, see docs/openstereo.md), --dist_mode under torchrun,
+and the rest of its options, which `python tools/train.py --help` lists in an OpenStereo
+checkout. Run from the top folder of that checkout, at commit {PINNED_COMMIT[:7]}:
+
+  torchrun --nproc_per_node N -m midas_loss.openstereo.train --dist_mode --cfg_file CFG
+  python -m midas_loss.openstereo.train --cfg_file CFG          # one process
+"""
+
+
 def build_parser() -> argparse.ArgumentParser:
-    """The launcher's own options (OpenStereo's pass through)."""
+    """The launcher's own options (OpenStereo's pass through); ``-h``/``--help`` prints them
+    and where OpenStereo's are, without an OpenStereo checkout."""
     p = argparse.ArgumentParser(
         prog="python -m midas_loss.openstereo.train",
-        description="OpenStereo's tools/train.py with MIDAS (a MIDAS: section in --cfg_file).",
-        add_help=False,
+        description="OpenStereo's tools/train.py with MIDAS (a MIDAS: section in --cfg_file).\n"
+        "The --midas_* options are this launcher's; they are removed before OpenStereo parses.",
+        epilog=_EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("--midas_force_commit", action="store_true")
-    p.add_argument("--midas_cpu", action="store_true")
-    p.add_argument("--midas_no_stubs", action="store_true")
-    p.add_argument("--midas_data_path", action="append", default=[], metavar="NAME=PATH")
+    p.add_argument("--midas_force_commit", action="store_true",
+                   help="accept a checkout at another commit (or without git)")
+    p.add_argument("--midas_cpu", action="store_true",
+                   help="run on CPUs: gloo instead of NCCL, no CUDA device (for tests)")
+    p.add_argument("--midas_no_stubs", action="store_true",
+                   help="import the optional FoundationStereo models for real")
+    p.add_argument("--midas_data_path", action="append", default=[], metavar="NAME=PATH",
+                   help="set cfgs/data_basic.py's DATA_PATH_DICT[NAME] for this run (repeatable)")
     return p
 
 
@@ -104,17 +122,25 @@ def prepare(root: str, cfg_file: str, *, force: bool = False, cpu: bool = False,
 
 
 def main(argv: Sequence[str] | None = None) -> None:
-    """Parse the launcher's options, :func:`prepare`, then run OpenStereo's ``main()``."""
-    ours, rest = build_parser().parse_known_args(sys.argv[1:] if argv is None else argv)
+    """Parse the launcher's options, :func:`prepare`, then run OpenStereo's ``main()``.
+
+    ``-h``/``--help`` prints the launcher's options and exits (status 0); a missing
+    ``--cfg_file`` or a malformed ``--midas_data_path`` prints the usage and exits (status 2).
+    """
+    parser = build_parser()
+    ours, rest = parser.parse_known_args(sys.argv[1:] if argv is None else argv)
     root = os.getcwd()
-    cfg_file = _cfg_file(rest)
+    try:
+        cfg_file, data_paths = _cfg_file(rest), _data_paths(ours.midas_data_path)
+    except ValueError as e:
+        parser.error(str(e))  # usage and the message, exit status 2
     done = prepare(
         root,
         cfg_file,
         force=ours.midas_force_commit,
         cpu=ours.midas_cpu,
         stubs=not ours.midas_no_stubs,
-        data_paths=_data_paths(ours.midas_data_path),
+        data_paths=data_paths,
     )
     if done and int(os.environ.get("RANK", "0")) == 0:
         print("midas_loss.openstereo: registered " + ", ".join(done), flush=True)

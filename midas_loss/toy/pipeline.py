@@ -150,6 +150,7 @@ def run_pipeline(
     log: Callable[[str], None] | None = None,
     dry_run: bool = False,
     command: str | None = None,
+    generate: Callable[[list[str]], int] | None = None,
 ) -> dict[str, Any]:
     """Run the whole mini-pipeline (see the module docstring) and write its outputs.
 
@@ -158,6 +159,9 @@ def run_pipeline(
         log: Where messages go (default ``print``).
         dry_run: Only calibrate and print the plan and time estimate.
         command: The command line that started the run (recorded in the outputs).
+        generate: ``midas-loss generate``'s entry point, to build the targets in this process
+            with one worker (see :func:`~midas_loss.toy.runner.generate_targets`; default: a
+            subprocess).
 
     Returns:
         Everything ``results.json`` holds: configuration, estimate, stage timings, per-run
@@ -289,7 +293,7 @@ def run_pipeline(
             fn = "two_members" if spec.members == "two" else "members"
             say(f"3/4 targets ({LABELS[m]}):")
             cache = out / spec.cache
-            generate_targets(cfg, out, filelist, cache, f"{ens_py}:{fn}", list(spec.args), say)
+            generate_targets(cfg, out, filelist, cache, f"{ens_py}:{fn}", list(spec.args), say, generate)
             slots[m] = num_slots(cache)
         timings["targets"] = time.perf_counter() - t0
 

@@ -11,7 +11,7 @@ import numpy as np
 
 from .config import LABELS, THRESHOLDS
 
-__all__ = ["format_tables", "jsonable", "pyplot", "write_figures"]
+__all__ = ["Figures", "figures", "format_tables", "jsonable", "write_figures"]
 
 
 def _agg(values: list[float]) -> tuple[float, float]:
@@ -63,9 +63,38 @@ def format_tables(results: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def pyplot(log: Callable[[str], None], what: str) -> Any:
-    """``matplotlib.pyplot`` on the Agg back-end, or ``None`` (after a note to ``log`` that
-    no ``what`` are written) when matplotlib is not installed."""
+class Figures:
+    """Where the pipeline's figures go: ``out/figures/NAME.png`` at 90 dpi, each recorded.
+
+    Attributes:
+        plt: ``matplotlib.pyplot`` on the Agg back-end.
+        folder: ``out/figures`` (made).
+        written: The paths saved so far.
+    """
+
+    def __init__(self, plt: Any, out: Path) -> None:
+        self.plt, self.folder, self.written = plt, out / "figures", []
+        self.folder.mkdir(parents=True, exist_ok=True)
+
+    def save(self, fig: Any, name: str) -> None:
+        """Save ``fig`` as ``NAME.png``, close it and record its path."""
+        path = self.folder / f"{name}.png"
+        fig.savefig(path, dpi=90)
+        self.plt.close(fig)
+        self.written.append(str(path))
+
+
+def figures(out: Path, log: Callable[[str], None], what: str) -> Figures | None:
+    """The :class:`Figures` of a figure writer of the pipeline.
+
+    Args:
+        out: The output folder (figures go to ``out/figures``).
+        log: Where a note goes when matplotlib is missing.
+        what: What the note says is not written.
+
+    Returns:
+        The figures, or ``None`` when matplotlib is not installed.
+    """
     try:
         import matplotlib
 
@@ -74,7 +103,7 @@ def pyplot(log: Callable[[str], None], what: str) -> Any:
     except ImportError:
         log(f"matplotlib is not installed: no {what} (pip install 'midas-loss[plot]')")
         return None
-    return plt
+    return Figures(plt, out)
 
 
 def write_figures(
@@ -83,25 +112,23 @@ def write_figures(
     out: Path,
     log: Callable[[str], None],
 ) -> list[str]:
-    """Disparity and error maps of the members and the first seed's students on Motorcycle.
+    """Disparity and error maps of the members and the first seed's students on Motorcycle,
+    ``motorcycle_<resolution>_<estimator>.png``.
 
     Args:
         results: The pipeline's result (members, students, scores, resolutions).
         maps: Run name -> ``"<resolution>/<estimator>"`` -> predicted disparity.
-        out: Output folder (figures go to ``out/figures``).
-        log: Where a note goes when matplotlib is missing.
+        out, log: As in :func:`figures`.
 
     Returns:
-        The paths of the PNG files written (none without matplotlib).
+        :attr:`Figures.written` (empty without matplotlib).
     """
-    plt = pyplot(log, "figures")
-    if plt is None:
+    figs = figures(out, log, "figures")
+    if figs is None:
         return []
     from .motorcycle import load_motorcycle
 
-    fig_dir = out / "figures"
-    fig_dir.mkdir(parents=True, exist_ok=True)
-    written = []
+    plt = figs.plt
     first_seed = results["config"]["seeds"][0]
     rows = [(f"member {m['name']}", m["name"]) for m in results["members"]]
     rows += [
@@ -150,11 +177,8 @@ def write_figures(
                 f"Motorcycle, {res} resolution, {'DME' if est == 'dme' else 'soft-argmin'}",
                 fontsize=10,
             )
-            path = fig_dir / f"motorcycle_{res}_{est}.png"
-            fig.savefig(path, dpi=90)
-            plt.close(fig)
-            written.append(str(path))
-    return written
+            figs.save(fig, f"motorcycle_{res}_{est}")
+    return figs.written
 
 
 def jsonable(x: Any) -> Any:

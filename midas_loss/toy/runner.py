@@ -7,8 +7,9 @@
   ``workers = 1``) that feeds a :class:`~midas_loss.core.progress.Progress` bar;
 * the time estimate: :func:`calibrate`, :func:`schedule`, :func:`estimate_seconds`;
 * the target stage: :func:`generate_targets` runs the real ``midas-loss generate`` command line
-  (in this process for one worker, under ``torch.distributed.run`` for several),
-  :func:`num_slots` reads back the slots it wrote.
+  (in this process through the entry point its caller hands in, for one worker; else in a
+  subprocess, under ``torch.distributed.run`` for several), :func:`num_slots` reads back the
+  slots it wrote. The toy does not import :mod:`midas_loss.cli`, which imports the toy.
 """
 
 from __future__ import annotations
@@ -269,11 +270,13 @@ def generate_targets(
     spec: str,
     extra: list[str],
     log: Callable[[str], None],
+    generate: Callable[[list[str]], int] | None = None,
 ) -> float:
     """Build targets with the real command line (``midas-loss generate``).
 
-    With one worker the command runs in this process (``midas_loss.cli.main`` on the printed
-    arguments, on ``cfg.threads`` threads); with several, in ``torch.distributed.run`` with one
+    With one worker and ``generate`` the command runs in this process (``generate`` on the
+    printed arguments, on ``cfg.threads`` threads); with one worker and no ``generate``, in a
+    ``python -m midas_loss`` subprocess; with several, in ``torch.distributed.run`` with one
     process per worker.
 
     Args:
@@ -284,6 +287,8 @@ def generate_targets(
         spec: The ``--ensemble`` specification.
         extra: Further arguments (``["--min-pts", "1"]`` for the unfiltered targets).
         log: Where the command and its output go.
+        generate: ``midas-loss generate``'s entry point, called with the arguments after
+            ``generate`` (``midas-loss demo`` hands in :func:`midas_loss.cli.generate.main`).
 
     Returns:
         The seconds it took.
@@ -319,7 +324,7 @@ def generate_targets(
         cmd.append("--no-progress")
     log("$ " + " ".join(c if " " not in c else repr(c) for c in cmd[1:]))
     t0 = time.perf_counter()
-    if cfg.workers > 1:
+    if cfg.workers > 1 or generate is None:
         env = dict(os.environ)
         env["PYTHONPATH"] = _PACKAGE_PARENT + os.pathsep + env.get("PYTHONPATH", "")
         env["OMP_NUM_THREADS"] = str(cfg.threads)
@@ -329,7 +334,7 @@ def generate_targets(
         )
         status, printed = proc.returncode, proc.stdout
     else:
-        status, printed = _generate_here(cmd[cmd.index("midas_loss") + 1 :], cfg.threads)
+        status, printed = _generate_here(generate, cmd[cmd.index("generate") + 1 :], cfg.threads)
     if printed:
         log(printed.rstrip())
     if status != 0:
@@ -337,18 +342,16 @@ def generate_targets(
     return time.perf_counter() - t0
 
 
-def _generate_here(argv: list[str], threads: int) -> tuple[int, str]:
-    """``midas-loss`` with ``argv`` in this process on ``threads`` threads: (exit status, what
-    it printed on stdout)."""
-    from ..cli import main as cli_main  # the command line imports the toy pipeline
-
+def _generate_here(generate: Callable[[list[str]], int], argv: list[str], threads: int) -> tuple[int, str]:
+    """``generate(argv)`` in this process on ``threads`` threads: (exit status, what it printed
+    on stdout)."""
     previous = torch.get_num_threads()
     printed = io.StringIO()
     torch.set_num_threads(threads)
     try:
         with contextlib.redirect_stdout(printed):
             try:
-                status = cli_main(argv)
+                status = generate(argv)
             except SystemExit as exc:  # argparse's errors
                 status = exc.code if isinstance(exc.code, int) else 1
     finally:

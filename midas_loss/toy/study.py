@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 
 from .config import LABELS
-from .report import pyplot
+from .report import figures
 from .stats import METRICS
 
 __all__ = ["format_study", "write_study_figures"]
@@ -155,28 +155,26 @@ def format_study(results: dict[str, Any]) -> str:
 def write_study_figures(
     results: dict[str, Any], out: Path, log: Callable[[str], None]
 ) -> list[str]:
-    """Per-seed paired differences with their intervals, one figure per resolution.
+    """Per-seed paired differences with their intervals, one figure per resolution,
+    ``study_<resolution>.png``.
 
     Each panel (estimator x metric) shows, per arm, the seeds' ``arm - baseline`` as dots, the
     mean and its confidence interval as a bar, and 0 as a line.
 
     Args:
         results: The pipeline's result with its ``"study"`` entry.
-        out: Output folder (figures go to ``out/figures/study_<resolution>.png``).
-        log: Where a note goes when matplotlib is missing.
+        out, log: As in :func:`~midas_loss.toy.report.figures`.
 
     Returns:
-        The paths of the PNG files written (none without matplotlib).
+        :attr:`~midas_loss.toy.report.Figures.written` (empty without matplotlib).
     """
-    plt = pyplot(log, "study figures")
-    if plt is None:
+    figs = figures(out, log, "study figures")
+    if figs is None:
         return []
+    plt = figs.plt
     st = results["study"]
     base = st["baseline"]
     others = [a for a in st["arms"] if a != base]
-    fig_dir = out / "figures"
-    fig_dir.mkdir(parents=True, exist_ok=True)
-    written = []
     jitter = np.linspace(-0.15, 0.15, len(st["seeds"]))
     for res, by_est in st["cells"].items():
         fig, axes = plt.subplots(
@@ -218,8 +216,5 @@ def write_study_figures(
             f"{st['confidence']:.0%} paired t-interval (bars; red: excludes 0); below 0 = better",
             fontsize=9,
         )
-        path = fig_dir / f"study_{res}.png"
-        fig.savefig(path, dpi=90)
-        plt.close(fig)
-        written.append(str(path))
-    return written
+        figs.save(fig, f"study_{res}")
+    return figs.written
