@@ -58,17 +58,6 @@ def child(tree: str, op: str, backend: str, h: int, w: int, threads: int, repeat
     return float(json.loads(out.stdout.strip().splitlines()[-1]))
 
 
-def _cpu() -> str:
-    """The CPU model and its widest vector extension (Linux: /proc/cpuinfo)."""
-    try:
-        info = open("/proc/cpuinfo").read()
-    except OSError:
-        return "unknown CPU"
-    model = next((ln.split(":", 1)[1].strip() for ln in info.splitlines() if ln.startswith("model name")), "unknown CPU")
-    width = "AVX-512" if "avx512f" in info else "AVX2" if "avx2" in info else "no AVX2"
-    return f"{model} ({width})"
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--baseline", required=True, help="another checkout of midas-loss (its root folder)")
@@ -91,7 +80,9 @@ def main() -> None:
                 t = child(tree, op, backend, h, w, args.threads, args.repeat)
                 key = (name, op, backend, size)
                 best[key] = min(best.get(key, float("inf")), t)
-    print(f"CPU {_cpu()}, {args.threads} thread(s)")
+    from _machine import machine_line  # benchmarks/ is sys.path[0]
+
+    print(machine_line(args.threads))
     print(f"best of {args.rounds} rounds x {args.repeat} calls, trees alternating; baseline {trees['baseline']}")
     print(f"{'size':>9} | {'what':<26} | {'baseline ms':>11} | {'this ms':>9} | {'this/base':>9}")
     for op, backend, size in jobs:

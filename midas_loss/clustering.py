@@ -176,7 +176,7 @@ def _cluster_torch(pts: Tensor, disp: Tensor, num_bins: int, options: dict, dt: 
     budget = chunks.budget_for(pts.device, chunks.CLUSTER_POINTS, chunks.CLUSTER_DEVICE_POINTS)
     rows = chunks.rows_per_chunk(b_ * (n + 1) * w, budget, h)
     parts = [
-        _cluster_rows(pts[..., r0:r1, :].to(dt), disp[:, r0:r1].to(dt), num_bins, **options)
+        _cluster_rows(pts[..., r0:r1, :].to(dt), disp[:, r0:r1].to(dt), num_bins, options)
         for r0, r1 in chunks.row_ranges(h, rows)
     ]
     return stack_row_parts(parts, options["max_clusters"], (b_, h, w), dt, pts.device)
@@ -199,23 +199,15 @@ def stack_row_parts(
     return out
 
 
-def _cluster_rows(
-    pts: Tensor,
-    label: Tensor,
-    num_bins: int,
-    *,
-    radius: float,
-    min_pts: int,
-    label_weight: float,
-    label_scale: float,
-    max_clusters: int | None,
-    drop_noise: bool,
-) -> Tensor:
-    """:func:`cluster_modes` on validated inputs of the compute dtype (one row chunk).
+def _cluster_rows(pts: Tensor, label: Tensor, num_bins: int, options: dict) -> Tensor:
+    """:func:`cluster_modes` on validated inputs of the compute dtype (one row chunk), with the
+    options of :func:`cluster_options`.
 
     Works in a points-last layout (B, h, W, P): sorting and scanning along a contiguous
     dimension is faster on CPU than along dim 1 of (B, P, h, W).
     """
+    radius, min_pts, drop_noise = options["radius"], options["min_pts"], options["drop_noise"]
+    label_weight, label_scale, max_clusters = options["label_weight"], options["label_scale"], options["max_clusters"]
     b_, n, _, h, w = pts.shape
     dt = pts.dtype
     dev = pts.device

@@ -396,6 +396,27 @@ def test_official_preset_reproduces_the_release():
         mixture_laplacian_ce(prob, params, preset="official")
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_official_sum_test_is_the_release_isclose_to_the_last_bit(dtype):
+    """The written-out ``|s - 1| <= atol + rtol`` decides like ``torch.isclose`` on every value
+    near the tolerance (each side, 60 representable steps), at 0, 1, NaN and infinity."""
+    from midas_loss.official.loss import NORM_RANGE, OFFICIAL_SUM_ATOL, official_sum_ok
+
+    edge = torch.tensor(1.0, dtype=dtype) + torch.tensor(OFFICIAL_SUM_ATOL + 1e-5, dtype=dtype)
+    steps = [torch.stack([edge, 2 - edge])]
+    for towards in (10.0, -10.0):
+        x = steps[0]
+        for _ in range(60):
+            x = torch.nextafter(x, torch.full_like(x, towards))
+            steps.append(x)
+    s = torch.cat([*steps, torch.tensor([0.0, 1.0, float("nan"), float("inf")], dtype=dtype)])
+    totals = torch.cat([s * 1e3, s * 1e-3, s])  # s above, below and inside the clamp range
+    ref_s = totals / totals.clamp(*NORM_RANGE)
+    ref = torch.isclose(ref_s, torch.ones_like(ref_s), rtol=1e-5, atol=OFFICIAL_SUM_ATOL)
+    assert 0 < int(ref.sum()) < len(ref)
+    assert torch.equal(official_sum_ok(totals), ref)
+
+
 # ---------------------------------------------------------------------------------------------
 # LaplacianCE
 

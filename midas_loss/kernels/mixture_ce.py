@@ -87,7 +87,13 @@ def mixture_ce(
 
 def combine(sums: Sequence[Tensor], weights: Sequence[float], invalid: Tensor) -> Tensor:
     """``-sum_i w_i sums_i``, zero where ``invalid``, with the weights as Python numbers (no
-    host-to-device copy): at most 2N operations (one fewer per unit weight after the first)."""
+    host-to-device copy): at most 2N operations (one fewer per unit weight after the first).
+
+    Shape:
+        - sums: N x (B, H, W), ``sum_d t_d log p_id``
+        - invalid: (B, H, W)
+        - output: (B, H, W)
+    """
     out = sums[0] * -weights[0]
     for s, w in zip(sums[1:], weights[1:], strict=True):
         out = out - s if w == 1.0 else out + s * -w  # the same to the bit
@@ -119,7 +125,14 @@ def graph_ce(
 ) -> Tensor:
     """:func:`mixture_ce` as one differentiable expression of whole volumes, for
     ``torch.compile``: the compiler fuses the rendering into the sums (no (B, K, D, H, W)
-    tensor) and derives the same gradients as :class:`MixtureCE`'s hand-written ones."""
+    tensor) and derives the same gradients as :class:`MixtureCE`'s hand-written ones.
+
+    Shape:
+        - coeffs: 3 x (B, K, H, W), or dense: (B, D, H, W)
+        - invalid: (B, H, W)
+        - preds: N x (B, D, H, W)
+        - output: (B, H, W)
+    """
     if dense is None:
         mu_c, inv_b, log_c = (c.unsqueeze(2) for c in coeffs)
         grid = bin_grid(num_bins, cdtype, mu_c.device)
@@ -137,8 +150,8 @@ def graph_ce(
 
 
 def _rows(preds: Sequence[Tensor], coeffs: Coeffs | None, chunk_elements: int, device: bool) -> int:
-    """Rows per chunk: the (B, K, D, rows, W) scratch on a CPU, the whole work space on the
-    accelerator's schedule (:mod:`this module <midas_loss.kernels.mixture_ce>`)."""
+    """Rows per chunk such that ``chunk_elements`` bounds the (B, K, D, rows, W) scratch on a
+    CPU, the whole (K + 2) B D rows W work space on the accelerator's schedule."""
     b_, d, h, w = preds[0].shape
     k = coeffs[0].shape[1] if coeffs is not None else 0
     if device:
@@ -228,7 +241,7 @@ class MixtureCE(torch.autograd.Function):
         coeffs = None if dense is not None else (mu_c, inv_b, log_c)
         device = device_schedule(first.device)
         rows = _rows(preds, coeffs, chunk_elements, device)
-        target = None
+        target, parts = None, None
         with torch.no_grad():
             if device:
                 target = _TargetRows(coeffs, dense, first, rows, cdtype, True)
@@ -254,7 +267,7 @@ class MixtureCE(torch.autograd.Function):
         ctx.weights, ctx.from_logits, ctx.cdtype, ctx.rows = weights, from_logits, cdtype, rows
         # The accelerator's chunks of the coefficients and predictions (views of saved tensors,
         # whose version checks backward runs first), for backward.
-        ctx.target, ctx.parts = target, parts if device else None
+        ctx.target, ctx.parts = target, parts
         ctx.save_for_backward(mu_c, inv_b, log_c, dense, invalid, *preds)
         return result
 

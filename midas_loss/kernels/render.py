@@ -89,6 +89,10 @@ def slot_channels(params: Tensor, dtype: torch.dtype) -> tuple[Tensor, Tensor, T
 
     Four element-wise operations and a reduction over the channels, whatever the sizes (a
     finite value is the one that ``nan_to_num`` leaves unchanged).
+
+    Shape:
+        - params: (B, K, 3, H, W)
+        - w, mu, b, inactive: (B, K, H, W)
     """
     p = params.to(dtype)
     q = p.nan_to_num(0.0, 0.0, 0.0)

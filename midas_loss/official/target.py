@@ -146,17 +146,7 @@ def official_target(
     if len(dtypes) == 1 and device_schedule(members[0].device):
         return _target_device(members, disp, eps, split_rounds, knobs)
     modes = [official_find_modes(m, eps=eps, rounds=split_rounds, check_values=False) for m in members]
-    return official_cluster_modes(
-        torch.cat(modes, 1),
-        disp,
-        radius=radius,
-        min_pts=min_pts,
-        label_weight=label_weight,
-        label_scale=label_scale,
-        label_repeats=label_repeats,
-        rounds=cluster_rounds,
-        check_values=False,
-    )
+    return official_cluster_modes(torch.cat(modes, 1), disp, **knobs, check_values=False)
 
 
 def _target_device(
