@@ -41,6 +41,7 @@ from .mixture import (
 from .modes import count_modes, find_modes
 from .offline.generate import generate_targets
 from .offline.summary import GenerationSummary
+from .online import OnlineTarget
 from .presets import PRESETS, Preset, official_label_correction
 from .target import DEFAULT_MAX_MODES, MidasTarget, midas_target
 
@@ -60,6 +61,7 @@ __all__ = [
     "LaplacianCE",
     "MidasTarget",
     "MixtureLaplacianCE",
+    "OnlineTarget",
     "Preset",
     "RenderMixture",
     "SoftArgmin",

@@ -39,6 +39,7 @@ PUBLIC_API = [
     "LaplacianCE",
     "MidasTarget",
     "MixtureLaplacianCE",
+    "OnlineTarget",
     "Preset",
     "RenderMixture",
     "SoftArgmin",

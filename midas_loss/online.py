@@ -1,0 +1,158 @@
+"""MIDAS targets built during training, without a cache: :class:`OnlineTarget`.
+
+The offline path runs every member over every full image once and caches the target, which
+forbids augmentations that move pixels. :class:`OnlineTarget` builds the target in the training
+step instead, from the batch the student sees after the geometric augmentation (crop, scale,
+flip) and before the student-only photometric one (colour jitter, occlusion): the frozen
+members run in eval mode under ``torch.inference_mode()`` (optionally under autocast) and the
+target (:class:`~midas_loss.target.MidasTarget`) is built on the same device.
+
+Windows. A member run on the crop alone misses what lies outside it: worst are left-image
+pixels whose match in the right image falls left of the crop. Given the uncropped images and
+each sample's crop, the members run on a *window* around the crop: wider to the left by the
+disparity range (D pixels), by ``margin`` pixels on the other sides (and to the left beyond
+the disparity range), clipped to the image; the volumes are then cropped back to the crop. The
+running itself is generation's (:func:`midas_loss.offline.stages.run_members`: pad to
+``pad_to``, run, crop back), so on full images the online target equals the one generation
+builds, bit for bit (same back-end and dtype).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from torch import Tensor, nn
+
+from .core.checks import check_choice, check_number
+from .offline.inference import PRECISIONS, Precision, autocast_dtype
+from .offline.stages import run_members
+from .target import MidasTarget
+
+__all__ = ["OnlineTarget", "crop_window"]
+
+
+def crop_window(
+    crop: tuple[int, int, int, int], image_size: tuple[int, int], num_bins: int, margin: int
+) -> tuple[int, int, int, int]:
+    """The window the members run on for one crop: ``(top, left, bottom, right)``, exclusive
+    ends, in image pixels.
+
+    Args:
+        crop: ``(y0, x0, h, w)``: the crop's top-left corner and size.
+        image_size: ``(H, W)`` of the uncropped image.
+        num_bins: The members' disparity range D (pixels at the image's resolution).
+        margin: Receptive-field margin in pixels, on every side (and beyond D on the left).
+
+    Returns:
+        The window, clipped to the image.
+    """
+    y0, x0, h, w = crop
+    height, width = image_size
+    return max(0, y0 - margin), max(0, x0 - num_bins - margin), min(height, y0 + h + margin), min(width, x0 + w + margin)
+
+
+class OnlineTarget(nn.Module):
+    """MIDAS target parameters from frozen ensemble members, built in the training step.
+
+    Args:
+        members: The pre-trained members; each is called as ``member(left, right)`` and returns
+            a probability volume (B, D, H, W) (or a sequence whose last entry is one). They are
+            frozen here: eval mode, no gradients.
+        num_bins: The student's D; a member whose D differs is refused.
+        target: The target construction (default ``MidasTarget()``, the paper preset).
+        margin: Receptive-field margin of the window around a crop, in pixels.
+        pad_to: Padding multiple of the members' input (as generation's ``--pad-to``).
+        precision: The members' autocast: ``"fp32"`` (none), ``"bf16"`` or ``"fp16"``.
+
+    Shape:
+        - left, right: (B, 3, H, W), the images before the student-only photometric
+          augmentation; uncropped when ``crops`` is given
+        - disp: (B, h, w), the label of what the student sees
+        - crops: B x (y0, x0, h, w), or ``None`` (the images are what the student sees)
+        - output: (B, K, 3, h, w), ready for :class:`~midas_loss.MixtureLaplacianCE`
+
+    Example:
+        >>> class Member(nn.Module):
+        ...     def forward(self, left, right):
+        ...         return torch.softmax(torch.zeros(left.shape[0], 24, *left.shape[2:]), 1)
+        >>> online = OnlineTarget([Member(), Member()], num_bins=24, pad_to=1)
+        >>> params = online(torch.rand(1, 3, 8, 8), torch.rand(1, 3, 8, 8), torch.full((1, 8, 8), 5.0))
+        >>> params.shape[2:]
+        torch.Size([3, 8, 8])
+    """
+
+    def __init__(
+        self,
+        members: Sequence[nn.Module],
+        *,
+        num_bins: int,
+        target: nn.Module | None = None,
+        margin: int = 16,
+        pad_to: int = 32,
+        precision: Precision = "fp32",
+    ) -> None:
+        super().__init__()
+        if isinstance(members, nn.Module) or not isinstance(members, Sequence) or not members:
+            raise TypeError(f"members: expected a non-empty sequence of modules, got {type(members).__name__}")
+        for i, m in enumerate(members):
+            if not isinstance(m, nn.Module):
+                raise TypeError(f"members[{i}]: expected an nn.Module, got {type(m).__name__}")
+        self.num_bins = int(check_number("num_bins", num_bins, minimum=1, integer=True))
+        self.margin = int(check_number("margin", margin, minimum=0, integer=True))
+        self.pad_to = int(check_number("pad_to", pad_to, minimum=1, integer=True))
+        check_choice("precision", precision, PRECISIONS)
+        self.precision: Precision = precision
+        self.members = nn.ModuleList(members)
+        self.members.requires_grad_(False)
+        self.target = target if target is not None else MidasTarget()
+
+    def train(self, mode: bool = True) -> OnlineTarget:
+        """The members stay in eval mode whatever the mode of the module around them."""
+        super().train(mode)
+        self.members.eval()
+        return self
+
+    def forward(
+        self,
+        left: Tensor,
+        right: Tensor,
+        disp: Tensor,
+        crops: Sequence[tuple[int, int, int, int]] | None = None,
+    ) -> Tensor:
+        """Target parameters for the batch; see the class docstring for the shapes."""
+        self.members.eval()
+        if left.dim() != 4 or right.shape != left.shape:
+            raise ValueError(
+                f"left, right: expected two (B, 3, H, W) batches of one shape, got {tuple(left.shape)} "
+                f"and {tuple(right.shape)}"
+            )
+        b, _, height, width = left.shape
+        if crops is None:
+            crops = [(0, 0, height, width)] * b
+        if len(crops) != b:
+            raise ValueError(f"crops: expected {b} crops (one per sample), got {len(crops)}")
+        sizes = {(int(c[2]), int(c[3])) for c in crops}
+        if len(sizes) != 1:
+            raise ValueError(f"crops: expected one crop size for the batch, got {sorted(sizes)}")
+        (h, w), = sizes
+        if disp.shape != (b, h, w):
+            raise ValueError(f"disp: expected shape {(b, h, w)} (B and the crop size), got {tuple(disp.shape)}")
+        vols: list[list[Tensor]] = []
+        cast = autocast_dtype(self.precision)
+        for i, crop in enumerate(crops):
+            y0, x0 = int(crop[0]), int(crop[1])
+            if y0 < 0 or x0 < 0 or y0 + h > height or x0 + w > width:
+                raise ValueError(f"crops[{i}]: expected a crop inside the {height}x{width} image, got {tuple(crop)}")
+            top, lft, bot, rgt = crop_window((y0, x0, h, w), (height, width), self.num_bins, self.margin)
+            v, d = run_members(
+                list(self.members), left[i, :, top:bot, lft:rgt], right[i, :, top:bot, lft:rgt],
+                left.device, self.pad_to, cast,
+            )
+            if d != self.num_bins:
+                raise ValueError(f"members: expected D = {self.num_bins} bins (the student's), got {d}")
+            vols.append([x[:, :, y0 - top : y0 - top + h, x0 - lft : x0 - lft + w] for x in v])
+        batch = [torch.cat([s[k] for s in vols]).contiguous() for k in range(len(self.members))]
+        with torch.inference_mode():
+            params = self.target(batch, disp.to(batch[0].device, torch.float32))
+        return params.clone()  # a normal tensor, usable in autograd as a constant
