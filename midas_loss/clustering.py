@@ -136,7 +136,7 @@ def cluster_modes(
     if use_numba(backend, pts, disp):
         from .kernels.cluster_numba import cluster_numba
 
-        return cluster_numba(pts.to(dt), disp.to(dt), num_bins, **options)
+        return cluster_numba(pts.to(dt), disp.to(dt), num_bins, options)
     return _cluster_torch(pts, disp, num_bins, options, dt)
 
 

@@ -183,10 +183,9 @@ def midas_target(
             if use_numba(backend, disp):
                 from .kernels.target_numba import target_numba
 
+                options = cluster_options(radius, min_pts, label_weight, label_scale, max_clusters, drop_noise)
                 return target_numba(
-                    members, disp, eps=eps, sigma=sigma, radius=radius, min_pts=int(min_pts),
-                    label_weight=label_weight, label_scale=label_scale, max_modes=max_modes,
-                    max_clusters=max_clusters, drop_noise=drop_noise,
+                    members, disp, options, eps=eps, sigma=sigma, max_modes=max_modes,
                     check="member_probs" if check_values else None,
                 )
     if check_values:

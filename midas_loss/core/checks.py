@@ -13,7 +13,7 @@ where a function offers that. :func:`assert_volume_values` checks a volume witho
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import torch
@@ -74,11 +74,17 @@ def check_nonnegative_values(name: str, t: Tensor) -> Tensor:
 
 def check_volume(name: str, value: Any, *, check_values: bool = True) -> Tensor:
     """A probability volume (B, D, H, W): floating, finite and non-negative, D >= 1."""
+    return _check_bins(name, value, check_volume_values if check_values else None)
+
+
+def _check_bins(name: str, value: Any, values: Callable[[str, Tensor], Any] | None) -> Tensor:
+    """A floating (B, D, H, W) tensor with D >= 1 (volumes and logits alike), its values
+    checked by ``values(name, t)`` when given."""
     t = check_rank(name, check_floating(name, value), 4, "(B, D, H, W)")
     if t.shape[1] < 1:
         raise ValueError(f"{name}: expected at least one disparity bin (D >= 1), got shape {shape_of(t)}")
-    if check_values:
-        check_volume_values(name, t)
+    if values is not None:
+        values(name, t)
     return t
 
 
@@ -143,12 +149,7 @@ def check_member_values(name: str, members: Sequence[Tensor]) -> None:
 
 def check_logits(name: str, value: Any, *, check_values: bool = False) -> Tensor:
     """A logit volume (B, D, H, W): floating; finite when ``check_values``."""
-    t = check_rank(name, check_floating(name, value), 4, "(B, D, H, W)")
-    if t.shape[1] < 1:
-        raise ValueError(f"{name}: expected at least one disparity bin (D >= 1), got shape {shape_of(t)}")
-    if check_values:
-        check_finite(name, t)
-    return t
+    return _check_bins(name, value, check_finite if check_values else None)
 
 
 def check_params(name: str, value: Any) -> Tensor:

@@ -271,6 +271,22 @@ def _label_ok(lab, num_bins):  # pragma: no cover - compiled
 
 
 @njit(inline="always")
+def _gather_points(src, count, j, n, scratch):  # pragma: no cover - compiled
+    """Append the points ``src[:count, :, j]`` with ``w > 0`` and a finite mu to a pixel's
+    ``n`` member points (``scratch``'s first three arrays); returns the new count."""
+    gw, gmu, gb = scratch[:3]
+    for k in range(count):
+        wk = src[k, 0, j]
+        mk = src[k, 1, j]
+        if wk > 0 and np.isfinite(mk):
+            gw[n] = wk
+            gmu[n] = mk
+            gb[n] = src[k, 2, j]
+            n += 1
+    return n
+
+
+@njit(inline="always")
 def _label_and_cluster(
     n, lab, label_weight, label_scale, num_bins, radius, min_pts, drop_noise, scratch
 ):  # pragma: no cover - compiled
@@ -297,7 +313,7 @@ def _cluster_kernel(
     p = n_pts + 1
     # Scratch, allocated once per thread (see :func:`~.runtime.run`).
     scratch = _cluster_scratch(p, pts)
-    gw, gmu, gb, order, cnt, tw, tmu, tb = scratch[:8]  # what this kernel uses itself
+    order, cnt, tw, tmu, tb = scratch[3:8]  # what this kernel uses itself
     res = np.empty((k_out, 3, width), dtype=pts.dtype)  # the row's output
     # The points of GATHER_BLOCK pixels at a time, contiguous: the modes' stride along N
     # and the channels is H * W, which maps one pixel's points onto one cache set.
@@ -319,15 +335,7 @@ def _cluster_kernel(
             nc = 0
             label_c = 0
             if _label_ok(lab, num_bins):
-                n = 0
-                for k in range(n_pts):
-                    wk = blk[k, 0, j0]
-                    mk = blk[k, 1, j0]
-                    if wk > 0 and np.isfinite(mk):
-                        gw[n] = wk
-                        gmu[n] = mk
-                        gb[n] = blk[k, 2, j0]
-                        n += 1
+                n = _gather_points(blk, n_pts, j0, 0, scratch)
                 nc, label_c = _label_and_cluster(
                     n, lab, label_weight, label_scale, num_bins, radius, min_pts, drop_noise, scratch
                 )
@@ -335,19 +343,19 @@ def _cluster_kernel(
         _store_row(out, res, b, y, k_out, redo_above)
 
 
-def cluster_numba(
-    pts: Tensor,
-    label: Tensor,
-    num_bins: int,
-    *,
-    radius: float,
-    min_pts: int,
-    label_weight: float,
-    label_scale: float,
-    max_clusters: int | None,
-    drop_noise: bool,
-) -> Tensor:
-    """:func:`midas_loss.cluster_modes` with the compiled kernel on validated CPU inputs.
+def option_scalars(options: dict, dt: torch.dtype) -> tuple:
+    """The kernels' clustering arguments ``radius, min_pts, label_weight, label_scale,
+    drop_noise`` from :func:`midas_loss.clustering.cluster_options`, typed for the compute
+    dtype ``dt`` (internal API)."""
+    return (
+        np.float64(options["radius"]), int(options["min_pts"]), scalar(options["label_weight"], dt),
+        scalar(options["label_scale"], dt), bool(options["drop_noise"]),
+    )
+
+
+def cluster_numba(pts: Tensor, label: Tensor, num_bins: int, options: dict) -> Tensor:
+    """:func:`midas_loss.cluster_modes` with the compiled kernel on validated CPU inputs;
+    ``options``: :func:`midas_loss.clustering.cluster_options`.
 
     ``pts`` and ``label`` must be float32 or float64 CPU tensors; they are converted to the
     compute dtype (that of ``pts``) and made contiguous here, so the kernel is compiled once per
@@ -362,17 +370,13 @@ def cluster_numba(
     b_, n, _, h, w = pts.shape
     pts_a = as_array(pts.contiguous())
     label_a = as_array(label.to(dt).contiguous())
+    max_clusters = options["max_clusters"]
     slots = max_clusters if max_clusters is not None else min(FIRST_SLOTS, n + 1)
     counts = np.zeros((b_, h, w), dtype=np.int64)
     out = torch.empty(b_, slots, 3, h, w, dtype=dt)
-    scalars = (
-        scalar(num_bins, dt), np.float64(radius), int(min_pts), scalar(label_weight, dt), scalar(label_scale, dt),
-        bool(drop_noise),
-    )
+    scalars = (scalar(num_bins, dt), *option_scalars(options, dt))
     run(_cluster_kernel, b_ * h, pts_a, label_a, *scalars, -1, as_array(out), counts)
-    if max_clusters is not None:
-        return out
-    full, more = widen_slots(out, counts)
+    full, more = widen_slots(out, counts, fixed=max_clusters is not None)
     if not more:
         return full
     del out

@@ -24,6 +24,12 @@ Kernel = Literal["target", "clusters", "modes", "official"]
 KERNELS: tuple[str, ...] = ("target", "clusters", "modes", "official")
 
 
+#: The clustering options of the calls (as :func:`midas_loss.clustering.cluster_options` gives them).
+_OPTIONS = {
+    "radius": 3.0, "min_pts": 2, "label_weight": 1.0, "label_scale": 0.8, "max_clusters": None, "drop_noise": True,
+}
+
+
 def _call(kernel: str, dtype: torch.dtype) -> None:
     """Call ``kernel`` once on a tiny input of ``dtype`` (every branch's types are those of a
     real call: the wrappers convert their arguments themselves)."""
@@ -32,18 +38,12 @@ def _call(kernel: str, dtype: torch.dtype) -> None:
     if kernel == "target":
         from .target_numba import target_numba
 
-        target_numba(
-            [probs], disp, eps=1e-3, sigma=1e-3, radius=3.0, min_pts=2, label_weight=1.0,
-            label_scale=0.8, max_modes=None, max_clusters=None, drop_noise=True,
-        )
+        target_numba([probs], disp, _OPTIONS, eps=1e-3, sigma=1e-3, max_modes=None)
     elif kernel == "clusters":
         from .cluster_numba import cluster_numba
 
         pts = torch.tensor([1.0, 1.0, 0.8], dtype=dtype).view(1, 1, 3, 1, 1).expand(1, 1, 3, 1, 2)
-        cluster_numba(
-            pts, disp, 4, radius=3.0, min_pts=2, label_weight=1.0, label_scale=0.8,
-            max_clusters=None, drop_noise=True,
-        )
+        cluster_numba(pts, disp, 4, _OPTIONS)
     elif kernel == "modes":
         from .modes_numba import find_modes_numba
 
@@ -52,8 +52,7 @@ def _call(kernel: str, dtype: torch.dtype) -> None:
         from .official_numba import official_target_numba
 
         official_target_numba(
-            [probs], disp, eps=1e-3, radius=3.0, min_pts=2, label_weight=1.0, label_scale=0.8,
-            split_rounds=2, cluster_rounds=2, label_repeats=3, sum_level_power=4,
+            [probs], disp, (3.0, 2, 1.0, 0.8, 3, 2), eps=1e-3, split_rounds=2, sum_level_power=4,
         )
 
 

@@ -331,15 +331,10 @@ def _official_kernel(
 def official_target_numba(
     members: Sequence[Tensor],
     disp: Tensor,
+    knobs: tuple[float, int, float, float, int, int],
     *,
     eps: float,
-    radius: float,
-    min_pts: int,
-    label_weight: float,
-    label_scale: float,
     split_rounds: int,
-    cluster_rounds: int,
-    label_repeats: int,
     sum_level_power: int,
     check: str | None = None,
 ) -> Tensor:
@@ -350,14 +345,13 @@ def official_target_numba(
         members: The members' probability volumes, of one dtype (float32 or float64), on the
             CPU (passed to the kernel as a typed list: no stacked copy).
         disp: Label disparity in bins (any floating dtype; cast to that of ``members``).
+        knobs: The clustering's ``(radius, min_pts, label_weight, label_scale, label_repeats,
+            rounds)``, as :class:`midas_loss.official.clustering.ClusterKnobs` holds them: the
+            chain radius along mu, the smallest point count of a kept chain, the label
+            point's weight and Laplace scale, how many times it counts, the clustering
+            rounds (output slots).
         eps: Edge and empty-mode threshold of the split.
-        radius: Chain radius along mu.
-        min_pts: Smallest point count of a kept chain.
-        label_weight: Weight of the label point.
-        label_scale: Laplace scale of the label point.
         split_rounds: Extraction rounds per member.
-        cluster_rounds: Clustering rounds (output slots).
-        label_repeats: How many times the label point counts.
         sum_level_power: log2 of the run length of the chain sums
             (:func:`midas_loss.official.clustering.sum_level_power` of the point count).
 
@@ -367,11 +361,12 @@ def official_target_numba(
     Shape:
         - members: M x (B, D, H, W)
         - disp: (B, H, W)
-        - output: (B, cluster_rounds, 3, H, W)
+        - output: (B, rounds, 3, H, W)
     """
+    radius, min_pts, label_weight, label_scale, label_repeats, rounds = knobs
     nb, nd, nh, nw = members[0].shape
     dtype = members[0].dtype
-    out = torch.empty(nb, cluster_rounds, 3, nh, nw, dtype=dtype)
+    out = torch.empty(nb, rounds, 3, nh, nw, dtype=dtype)
     if out.numel() == 0:
         return out
     xs = typed_list([as_array(m.contiguous()) for m in members])
@@ -384,7 +379,7 @@ def official_target_numba(
     bins = np.arange(nd, dtype=np_dtype)
     valid = _rows_valid(nb * nh, check)
     run(
-        _official_kernel, nb * nh, xs, lab, consts, bins, int(split_rounds), int(cluster_rounds),
+        _official_kernel, nb * nh, xs, lab, consts, bins, int(split_rounds), int(rounds),
         int(min_pts), int(sum_level_power), as_array(out), check is not None, valid,
     )
     _raise_invalid(check, valid, members)

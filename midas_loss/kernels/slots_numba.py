@@ -78,16 +78,19 @@ def _store_row(out, res, b, y, k_out, redo_above):  # pragma: no cover - compile
                     out[b, j, ch, y, x] = res[j, ch, x]
 
 
-def widen_slots(out: Tensor, counts: np.ndarray) -> tuple[Tensor, bool]:
+def widen_slots(out: Tensor, counts: np.ndarray, fixed: bool = False) -> tuple[Tensor, bool]:
     """The output of a first pass that wrote ``S = out.shape[1]`` slots and each pixel's cluster
     count ``counts``, with ``K'`` = the largest count slots; and whether some pixels have more
     than ``S`` clusters (their slots past ``S`` are empty in the result, still to be written).
+    ``fixed``: ``S`` was asked for (``max_clusters``), so ``out`` is the result as it is.
 
     Shape:
         - out: (B, S, 3, H, W)
         - counts: (B, H, W)
         - output: (B, K', 3, H, W)
     """
+    if fixed:
+        return out, False
     slots = out.shape[1]
     k_out = int(counts.max()) if counts.size else 0
     if k_out <= slots:

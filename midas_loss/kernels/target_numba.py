@@ -47,8 +47,10 @@ from torch import Tensor
 from .cluster_numba import (
     FIRST_SLOTS,
     _cluster_scratch,
+    _gather_points,
     _label_and_cluster,
     _label_ok,
+    option_scalars,
 )
 from .modes_numba import (
     _DE_BRUIJN_TABLE,
@@ -101,7 +103,7 @@ def _target_kernel(
     kept = np.empty((n_members, block), np.int64)
     # The clustering's scratch.
     cl = _cluster_scratch(p, out)
-    gw, gmu, gb, order, cnt, tw, tmu, tb = cl[:8]  # what this kernel uses itself
+    order, cnt, tw, tmu, tb = cl[3:8]  # what this kernel uses itself
     res = np.empty((k_out, 3, nw), dt)  # the row's output
     any_order = min_pts <= 2  # the chains depend on the points' mu order only (see above)
     cols = np.empty(block, np.int64)  # the second pass's columns
@@ -157,14 +159,7 @@ def _target_kernel(
                 if _label_ok(lab, num_bins):
                     n = 0
                     for m in range(n_members):
-                        for i in range(kept[m, j]):
-                            wk = modes[m, i, 0, j]
-                            mk = modes[m, i, 1, j]
-                            if wk > 0 and np.isfinite(mk):
-                                gw[n] = wk
-                                gmu[n] = mk
-                                gb[n] = modes[m, i, 2, j]
-                                n += 1
+                        n = _gather_points(modes[m], kept[m, j], j, n, cl)
                     nc, label_c = _label_and_cluster(
                         n, lab, label_weight, label_scale, num_bins, radius, min_pts, drop_noise, cl
                     )
@@ -190,24 +185,18 @@ def _target_kernel(
 def target_numba(
     members: Sequence[Tensor],
     disp: Tensor,
+    options: dict,
     *,
     eps: float,
     sigma: float,
-    radius: float,
-    min_pts: int,
-    label_weight: float,
-    label_scale: float,
     max_modes: int | None,
-    max_clusters: int | None,
-    drop_noise: bool,
     check: str | None = None,
 ) -> Tensor:
     """:func:`midas_loss.midas_target` (paper preset) with the fused kernel on validated inputs.
 
     ``members`` must be float32 or float64 CPU volumes of one dtype, the compute dtype; they
     are read in place when contiguous (else copied). ``disp`` is converted to that dtype.
-    ``radius`` is clamped to float64's largest finite value (the neighbourhood tests run in
-    float64), as :func:`midas_loss.cluster_modes` does. The kernel is compiled once per dtype, whatever the
+    ``options``: the clustering's, from :func:`midas_loss.clustering.cluster_options`. The kernel is compiled once per dtype, whatever the
     number of members. ``check``: the members' argument name, under which their values are
     checked as the kernel reads them (None: not checked).
 
@@ -222,13 +211,11 @@ def target_numba(
     label = as_array(disp.to(dt).contiguous())
     # Per member and pixel at most D modes (every bin a peak, on a plateau).
     k = max_modes if max_modes is not None else d
+    max_clusters = options["max_clusters"]
     slots = max_clusters if max_clusters is not None else FIRST_SLOTS
     counts = np.zeros((b_, h, w), dtype=np.int64)
     out = torch.empty(b_, slots, 3, h, w, dtype=dt)
-    args = (
-        scalar(d, dt), scalar(eps, dt), scalar(sigma, dt), int(k), np.float64(min(float(radius), float(torch.finfo(torch.float64).max))),
-        int(min_pts), scalar(label_weight, dt), scalar(label_scale, dt), bool(drop_noise),
-    )
+    args = (scalar(d, dt), scalar(eps, dt), scalar(sigma, dt), int(k), *option_scalars(options, dt))
     spill = max_clusters is None
     cap = SPILL_PER_PIXEL * w if spill else 0
     spill_x = np.empty((b_ * h, cap, 2), dtype=np.int32)
@@ -239,9 +226,7 @@ def target_numba(
         run(_target_kernel, b_ * h, xs, label, *args, -1, as_array(out), counts, spill, spill_x, spill_v, spill_n, BLOCK,
             _DE_BRUIJN_TABLE, check is not None, valid)
     _raise_invalid(check, valid, members)
-    if max_clusters is not None:
-        return out
-    full, more = widen_slots(out, counts)
+    full, more = widen_slots(out, counts, fixed=max_clusters is not None)
     if not more:
         return full
     del out

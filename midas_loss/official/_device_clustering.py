@@ -11,12 +11,26 @@ in a run instead of one per point.
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import torch
 from torch import Tensor
 
 from ..core.slots import EMPTY_SLOT
 
-__all__ = ["cluster_device", "ordered_sum_runs"]
+__all__ = ["ClusterKnobs", "cluster_device", "label_points", "ordered_sum_runs"]
+
+
+class ClusterKnobs(NamedTuple):
+    """The release clustering's validated settings (internal API), as every back-end takes
+    them: see :func:`~midas_loss.official.official_cluster_modes`."""
+
+    radius: float
+    min_pts: int
+    label_weight: float
+    label_scale: float
+    label_repeats: int
+    rounds: int
 
 
 def ordered_sum_runs(t: Tensor, power: int, levels: int) -> Tensor:
@@ -65,28 +79,42 @@ def ordered_sum_runs(t: Tensor, power: int, levels: int) -> Tensor:
     return out
 
 
+def label_points(
+    w: Tensor, mu: Tensor, b: Tensor, label: Tensor, knobs: ClusterKnobs
+) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """The points of both schedules' clustering: the members' then the label point (internal API).
+
+    Returns:
+        ``label_ok`` (finite labels), the points' weights, scales, locations (the label's 0
+        where not finite), multiplicities (the label's ``label_repeats``) and validity
+        (``w > 0``; the label where finite).
+
+    Shape:
+        - w, mu, b: (N, n)
+        - label: (n,)
+        - output: (n,), then (N + 1, n) each
+    """
+    num, n = w.shape
+    dtype, device = w.dtype, w.device
+    label_ok = torch.isfinite(label)
+    full = torch.full((1, n), 1.0, dtype=dtype, device=device)
+    weights = torch.cat([w, full * knobs.label_weight])
+    scales = torch.cat([b, full * knobs.label_scale])
+    locs = torch.cat([mu, torch.where(label_ok, label, 0.0).unsqueeze(0)])
+    mult = torch.cat([torch.ones(num, n, dtype=dtype, device=device), full * float(knobs.label_repeats)])
+    valid = torch.cat([w > 0, label_ok.unsqueeze(0)])
+    return label_ok, weights, scales, locs, mult, valid
+
+
 def cluster_device(
-    w: Tensor,
-    mu: Tensor,
-    b: Tensor,
-    label: Tensor,
-    *,
-    radius: float,
-    min_pts: int,
-    label_weight: float,
-    label_scale: float,
-    label_repeats: int,
-    rounds: int,
-    power: int,
-    levels: int,
+    w: Tensor, mu: Tensor, b: Tensor, label: Tensor, knobs: ClusterKnobs, *, power: int, levels: int
 ) -> Tensor:
     """Official clustering of member points and labels, as the CPU schedule's code does it.
 
     Args:
         w, mu, b: The member points' channels, in the compute dtype.
         label: The labels (non-finite: empty slots only).
-        radius, min_pts, label_weight, label_scale, label_repeats, rounds: As in
-            :func:`~midas_loss.official.official_cluster_modes`.
+        knobs: The settings of :func:`~midas_loss.official.official_cluster_modes`.
         power, levels: The chain sums' order (:func:`ordered_sum_runs`).
 
     Returns:
@@ -97,16 +125,11 @@ def cluster_device(
         - label: (n,)
         - output: (rounds, 3, n)
     """
-    num, n = w.shape
+    radius, min_pts, rounds = knobs.radius, knobs.min_pts, knobs.rounds
+    n = w.shape[1]
     dtype, device = w.dtype, w.device
-    npts = num + 1
-    label_ok = torch.isfinite(label)
-    full = torch.full((1, n), 1.0, dtype=dtype, device=device)
-    weights = torch.cat([w, full * label_weight])
-    scales = torch.cat([b, full * label_scale])
-    locs = torch.cat([mu, torch.where(label_ok, label, 0.0).unsqueeze(0)])
-    mult = torch.cat([torch.ones(num, n, dtype=dtype, device=device), full * float(label_repeats)])
-    valid = torch.cat([w > 0, label_ok.unsqueeze(0)])
+    label_ok, weights, scales, locs, mult, valid = label_points(w, mu, b, label, knobs)
+    npts = weights.shape[0]
     s, order = torch.sort(torch.where(valid, locs, torch.inf), dim=0, stable=True)
     ws, bs, ms = torch.stack([weights, scales, mult]).gather(1, order.expand(3, npts, n)).unbind(0)
     vs = valid.gather(0, order)

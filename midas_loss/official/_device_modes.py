@@ -17,12 +17,14 @@ depend on the member count or the image size beyond the chunk count.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import torch
 from torch import Tensor
 
 from ..core.slots import EMPTY_SLOT
 
-__all__ = ["split_device", "split_tables"]
+__all__ = ["span_modes", "split_device", "split_tables"]
 
 
 def split_tables(num_bins: int, n: int, dtype: torch.dtype, device: torch.device) -> Tensor:
@@ -119,7 +121,6 @@ def _modes(
     The float operations of modes._split_chunk's round body, on (R, n) vectors.
     """
     rounds, n = at.shape
-    dtype = table.dtype
     tab = table.view(3, -1)
     pix = torch.arange(n, device=at.device)
     lo = first.index_select(0, at.view(-1)).view(rounds, n).long()
@@ -135,19 +136,51 @@ def _modes(
     prev_r = torch.where(active, hi, -1).unsqueeze(0)
     p_lo = p_lo * ((prev_r == lo.unsqueeze(1)) & earlier).any(1)
     p_hi = p_hi * (ext & ~((prev_l == hi.unsqueeze(1)) & earlier).any(1))
+
+    def upper(idx: Tensor) -> tuple[Tensor, Tensor]:
+        return tab[:2].index_select(1, (idx * n + pix).view(-1)).view(2, rounds, n).unbind(0)
+
+    return torch.stack(span_modes(lo, hi, own_end, ps_lo, qs_lo, p_lo, p_hi, active, eps, upper), 1)
+
+
+def span_modes(
+    lo: Tensor,
+    hi: Tensor,
+    own_end: Tensor,
+    ps_lo: Tensor,
+    qs_lo: Tensor,
+    p_lo: Tensor,
+    p_hi: Tensor,
+    active: Tensor,
+    eps: float,
+    upper: Callable[[Tensor], tuple[Tensor, Tensor]],
+) -> tuple[Tensor, Tensor, Tensor]:
+    """``(w, mu, b)`` of the spans ``[lo, hi]`` (both schedules' round body; internal API).
+
+    Args:
+        lo, hi, own_end: A span's first and last bin, and the last bin of its own cell.
+        ps_lo, qs_lo: The cell's suffix sums of ``p`` and ``d * p`` from ``lo``.
+        p_lo, p_hi: ``p`` at ``lo`` taken off the span (0 unless already removed), ``p`` at
+            ``hi`` added to it (0 unless it joins the span).
+        active: Rounds that extract a mode (else the empty slot).
+        eps: The empty-mode threshold on the span's mass.
+        upper: The suffix sums of ``p`` and ``d * p`` at the given bins (of the own cell).
+    """
+    dtype = ps_lo.dtype
     lo_f, hi_f = lo.to(dtype), hi.to(dtype)
     mass = ps_lo - p_lo + p_hi
-    moment = qs_lo - lo_f * p_lo + hi_f * p_hi
+    moment = qs_lo - lo_f * p_lo + hi_f * p_hi  # sum of d * p over the span
     safe = torch.where(mass > 0, mass, 1.0)
     mu = moment / safe
+    # b = sum p |d - mu| splits at t = floor(mu): bins > t form the "upper" part
     t = torch.minimum(torch.maximum(torch.floor(mu).long(), lo), hi)
     up = t + 1
     up_own = up <= own_end
     up_at = torch.where(up_own, up, lo)
     hi_up = p_hi * (hi > t)
-    ps_at, mom_at = tab[:2].index_select(1, (up_at * n + pix).view(-1)).view(2, rounds, n).unbind(0)
+    ps_at, mom_at = upper(up_at)
     ps_up = ps_at * up_own + hi_up
     mom_up = mom_at * up_own + hi_f * hi_up
     b = ((mu * (mass - 2.0 * ps_up) - (moment - 2.0 * mom_up)) / safe).clamp_min(0.0)
     keep = active & (mass >= eps)
-    return torch.stack([mass * keep, mu * keep, torch.where(keep, b, EMPTY_SLOT[2])], 1)
+    return mass * keep, mu * keep, torch.where(keep, b, EMPTY_SLOT[2])

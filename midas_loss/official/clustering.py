@@ -37,13 +37,16 @@ from ..core.schedule import device_schedule
 from ..core.slots import EMPTY_SLOT
 from ..kernels import chunks
 from ..kernels.chunks import row_ranges, rows_per_chunk
-from ._device_clustering import cluster_device
+from ._device_clustering import ClusterKnobs, cluster_device, label_points
 from .modes import CHUNK_ELEMENTS, RELEASE_ROUNDS
 
 __all__ = [
     "CHUNK_ELEMENTS",
     "RELEASE_LABEL_REPEATS",
     "SUM_LEVELS",
+    "ClusterKnobs",
+    "check_slots_and_label",
+    "cluster_knobs",
     "official_cluster_modes",
     "ordered_sum",
     "sum_level_power",
@@ -54,6 +57,27 @@ RELEASE_LABEL_REPEATS: int = 3
 
 #: Partial-sum levels of :func:`ordered_sum` (those of torch's CPU ``multi_row_sum``).
 SUM_LEVELS: int = 4
+
+
+def cluster_knobs(
+    radius: float,
+    min_pts: int,
+    label_weight: float,
+    label_scale: float,
+    label_repeats: int,
+    rounds: int,
+    rounds_name: str = "rounds",
+) -> ClusterKnobs:
+    """Check the clustering's settings (``rounds_name``: the argument ``rounds`` came as) and
+    return them as :class:`ClusterKnobs` (internal API)."""
+    return ClusterKnobs(
+        radius=float(check_number("radius", radius, minimum=0.0)),
+        min_pts=int(check_number("min_pts", min_pts, minimum=1, integer=True)),
+        label_weight=float(check_number("label_weight", label_weight, minimum=0.0, strict_min=True)),
+        label_scale=float(check_number("label_scale", label_scale, minimum=0.0, strict_min=True)),
+        label_repeats=int(check_number("label_repeats", label_repeats, minimum=1, integer=True)),
+        rounds=int(check_number(rounds_name, rounds, minimum=1, integer=True)),
+    )
 
 
 def sum_level_power(num: int) -> int:
@@ -99,30 +123,13 @@ def ordered_sum(t: Tensor) -> Tensor:
     return acc[0]
 
 
-def _cluster_chunk(
-    w: Tensor,
-    mu: Tensor,
-    b: Tensor,
-    label: Tensor,
-    *,
-    radius: float,
-    min_pts: int,
-    label_weight: float,
-    label_scale: float,
-    label_repeats: int,
-    rounds: int,
-) -> Tensor:
+def _cluster_chunk(w: Tensor, mu: Tensor, b: Tensor, label: Tensor, knobs: ClusterKnobs) -> Tensor:
     """Official clustering of member points (N, n) and labels (n,); returns (rounds, 3, n)."""
-    num, n = w.shape
+    radius, min_pts, rounds = knobs.radius, knobs.min_pts, knobs.rounds
+    n = w.shape[1]
     dtype, device = w.dtype, w.device
-    npts = num + 1
-    label_ok = torch.isfinite(label)
-    full = torch.full((1, n), 1.0, dtype=dtype, device=device)
-    weights = torch.cat([w, full * label_weight])
-    scales = torch.cat([b, full * label_scale])
-    locs = torch.cat([mu, torch.where(label_ok, label, 0.0).unsqueeze(0)])
-    mult = torch.cat([torch.ones(num, n, dtype=dtype, device=device), full * float(label_repeats)])
-    valid = torch.cat([w > 0, label_ok.unsqueeze(0)])
+    label_ok, weights, scales, locs, mult, valid = label_points(w, mu, b, label, knobs)
+    npts = weights.shape[0]
     sort_key = torch.where(valid, locs, torch.inf)
     s, order = torch.sort(sort_key, dim=0, stable=True)
     ws = weights.gather(0, order)
@@ -165,6 +172,14 @@ def _cluster_chunk(
         alive = alive & ~chain
     empty = torch.tensor(EMPTY_SLOT, dtype=dtype, device=device).view(1, 3, 1)
     return torch.where(label_ok.view(1, 1, n), out, empty)
+
+
+def check_slots_and_label(name: str, params: Tensor, disp: Tensor) -> tuple[Tensor, Tensor]:
+    """Check mode slots ``name`` (B, K, 3, H, W) and their label ``disp`` (B, H, W) (internal
+    API); returns both."""
+    params = check_params(name, params)
+    batch, _, _, height, width = params.shape
+    return params, check_disparity("disp", disp, batch, height, width)
 
 
 def official_cluster_modes(
@@ -238,30 +253,17 @@ def official_cluster_modes(
         - disp: (B, H, W)
         - output: (B, rounds, 3, H, W)
     """
-    modes = check_params("modes", modes)
+    modes, disp = check_slots_and_label("modes", modes, disp)
     batch, num, _, height, width = modes.shape
-    disp = check_disparity("disp", disp, batch, height, width)
     check_same_device(("modes", "disp"), (modes, disp))
     if check_values:
         check_finite("modes", modes)
-    radius = float(check_number("radius", radius, minimum=0.0))
-    min_pts = int(check_number("min_pts", min_pts, minimum=1, integer=True))
-    label_weight = float(check_number("label_weight", label_weight, minimum=0.0, strict_min=True))
-    label_scale = float(check_number("label_scale", label_scale, minimum=0.0, strict_min=True))
-    label_repeats = int(check_number("label_repeats", label_repeats, minimum=1, integer=True))
-    rounds = int(check_number("rounds", rounds, minimum=1, integer=True))
+    knobs = cluster_knobs(radius, min_pts, label_weight, label_scale, label_repeats, rounds)
+    rounds = knobs.rounds
     cdtype = compute_dtype(modes.dtype)
     out = torch.empty(batch, rounds, 3, height, width, dtype=modes.dtype, device=modes.device)
     if out.numel() == 0:
         return out
-    knobs = dict(
-        radius=radius,
-        min_pts=min_pts,
-        label_weight=label_weight,
-        label_scale=label_scale,
-        label_repeats=label_repeats,
-        rounds=rounds,
-    )
     if device_schedule(modes.device):
         return _cluster_modes_device(modes, disp, out, cdtype, knobs)
     rows = rows_per_chunk(8 * (num + 1) * width, CHUNK_ELEMENTS, height)
@@ -270,7 +272,7 @@ def official_cluster_modes(
             part = modes[bi, :, :, h0:h1].to(cdtype)
             w, mu, b = (part[:, c].reshape(num, (h1 - h0) * width) for c in range(3))
             label = disp[bi, h0:h1].reshape(-1).to(cdtype)
-            res = _cluster_chunk(w, mu, b, label, **knobs)
+            res = _cluster_chunk(w, mu, b, label, knobs)
             out[bi, :, :, h0:h1] = res.view(rounds, 3, h1 - h0, width).to(modes.dtype)
     return out
 
@@ -282,12 +284,12 @@ def device_cluster_work(points: int, rounds: int) -> int:
 
 
 def _cluster_modes_device(
-    modes: Tensor, disp: Tensor, out: Tensor, dtype: torch.dtype, knobs: dict
+    modes: Tensor, disp: Tensor, out: Tensor, dtype: torch.dtype, knobs: ClusterKnobs
 ) -> Tensor:
     """:func:`official_cluster_modes` on the accelerator's schedule: chunks of the device
     budget (:data:`midas_loss.kernels.chunks.OFFICIAL_DEVICE_ELEMENTS`), the same results."""
     batch, num, _, height, width = modes.shape
-    rounds = knobs["rounds"]
+    rounds = knobs.rounds
     budget = chunks.budget_for(modes.device, CHUNK_ELEMENTS, chunks.OFFICIAL_DEVICE_ELEMENTS)
     per_row = device_cluster_work(num + 1, rounds) * width
     power = sum_level_power(num + 1)
@@ -296,6 +298,6 @@ def _cluster_modes_device(
         nb, _, _, nr, _ = part.shape
         w, mu, b = part.permute(2, 1, 0, 3, 4).reshape(3, num, nb * nr * width).to(dtype).unbind(0)
         label = disp[bs, rs].reshape(-1).to(dtype)
-        res = cluster_device(w, mu, b, label, **knobs, power=power, levels=SUM_LEVELS)
+        res = cluster_device(w, mu, b, label, knobs, power=power, levels=SUM_LEVELS)
         out[bs, :, :, rs] = res.view(rounds, 3, nb, nr, width).permute(2, 0, 1, 3, 4)
     return out

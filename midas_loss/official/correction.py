@@ -10,8 +10,9 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from ..core.checks import check_disparity, check_number, check_params
+from ..core.checks import check_number
 from ..core.dtypes import compute_dtype
+from .clustering import check_slots_and_label
 
 __all__ = ["official_label_correction"]
 
@@ -56,9 +57,7 @@ def official_label_correction(
         - disp: (B, H, W)
         - output: (B, K, 3, H, W)
     """
-    params = check_params("params", params)
-    b_, _k, _, h, w = params.shape
-    disp = check_disparity("disp", disp, b_, h, w)
+    params, disp = check_slots_and_label("params", params, disp)
     low, high = scale_range
     check_number("scale_range[0]", low, minimum=0.0, strict_min=True)
     check_number("scale_range[1]", high, minimum=low)

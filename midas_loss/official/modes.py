@@ -43,10 +43,9 @@ from torch import Tensor
 from ..core.checks import check_number, check_volume
 from ..core.dtypes import compute_dtype
 from ..core.schedule import device_schedule
-from ..core.slots import EMPTY_SLOT
 from ..kernels import chunks
 from ..kernels.chunks import row_ranges, rows_per_chunk
-from ._device_modes import split_device, split_tables
+from ._device_modes import span_modes, split_device, split_tables
 
 __all__ = ["CHUNK_ELEMENTS", "RELEASE_ROUNDS", "official_find_modes"]
 
@@ -163,25 +162,9 @@ def _split_chunk(src: Tensor, eps: float, rounds: int, dtype: torch.dtype) -> Te
         kint_hi, p_hi = at(3, hi), at(4, hi)
         p_lo = p_lo * (prev_r[:k] == lo).any(0)  # 0 unless already removed
         p_hi = p_hi * (ext & ~(prev_l[:k] == hi).any(0))  # 0 unless it joins the span
-        lo_f, hi_f = lo.to(dtype), hi.to(dtype)
-        mass = ps_lo - p_lo + p_hi
-        moment = qs_lo - lo_f * p_lo + hi_f * p_hi  # sum of d * p over the span
-        safe = torch.where(mass > 0, mass, 1.0)
-        mu = moment / safe
-        # b = sum p |d - mu| splits at t = floor(mu): bins > t form the "upper" part
-        t = torch.minimum(torch.maximum(torch.floor(mu).long(), lo), hi)
-        up = t + 1
-        up_own = up <= own_end
-        up_at = torch.where(up_own, up, lo)
-        hi_up = p_hi * (hi > t)
-        ps_up = at(0, up_at) * up_own + hi_up
-        mom_up = at(1, up_at) * up_own + hi_f * hi_up
-        b = ((mu * (mass - 2.0 * ps_up) - (moment - 2.0 * mom_up)) / safe).clamp_min(0.0)
-
-        keep = active & (mass >= eps)
-        out[k, 0] = mass * keep
-        out[k, 1] = mu * keep
-        out[k, 2] = torch.where(keep, b, EMPTY_SLOT[2])
+        out[k, 0], out[k, 1], out[k, 2] = span_modes(
+            lo, hi, own_end, ps_lo, qs_lo, p_lo, p_hi, active, eps, lambda i: (at(0, i), at(1, i))
+        )
 
         # remove the cell; its right neighbour loses its first bin (its key drops to the
         # maximum of its remaining bins)

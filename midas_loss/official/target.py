@@ -35,6 +35,8 @@ from ._device_modes import split_device, split_tables
 from .clustering import (
     RELEASE_LABEL_REPEATS,
     SUM_LEVELS,
+    ClusterKnobs,
+    cluster_knobs,
     device_cluster_work,
     official_cluster_modes,
     sum_level_power,
@@ -101,13 +103,10 @@ def official_target(
     disp = check_disparity("disp", disp, batch, height, width)
     check_same_device(("member_probs", "disp"), (members[0], disp))
     eps = float(check_number("eps", eps, minimum=0.0))
-    radius = float(check_number("radius", radius, minimum=0.0))
-    min_pts = int(check_number("min_pts", min_pts, minimum=1, integer=True))
-    label_weight = float(check_number("label_weight", label_weight, minimum=0.0, strict_min=True))
-    label_scale = float(check_number("label_scale", label_scale, minimum=0.0, strict_min=True))
     split_rounds = int(check_number("split_rounds", split_rounds, minimum=1, integer=True))
-    cluster_rounds = int(check_number("cluster_rounds", cluster_rounds, minimum=1, integer=True))
-    label_repeats = int(check_number("label_repeats", label_repeats, minimum=1, integer=True))
+    knobs = cluster_knobs(
+        radius, min_pts, label_weight, label_scale, label_repeats, cluster_rounds, "cluster_rounds"
+    )
     dtypes = {m.dtype for m in members}
     if use_numba(backend, *members, disp):
         if len(dtypes) > 1:
@@ -122,35 +121,22 @@ def official_target(
             return official_target_numba(
                 [m.detach() for m in members],
                 disp.detach(),
+                knobs,
                 eps=eps,
-                radius=radius,
-                min_pts=min_pts,
-                label_weight=label_weight,
-                label_scale=label_scale,
                 split_rounds=split_rounds,
-                cluster_rounds=cluster_rounds,
-                label_repeats=label_repeats,
                 sum_level_power=sum_level_power(len(members) * split_rounds + 1),
                 check="member_probs" if check_values else None,
             )
     if check_values:
         check_member_values("member_probs", members)
-    knobs = dict(
-        radius=radius,
-        min_pts=min_pts,
-        label_weight=label_weight,
-        label_scale=label_scale,
-        label_repeats=label_repeats,
-        rounds=cluster_rounds,
-    )
     if len(dtypes) == 1 and device_schedule(members[0].device):
         return _target_device(members, disp, eps, split_rounds, knobs)
     modes = [official_find_modes(m, eps=eps, rounds=split_rounds, check_values=False) for m in members]
-    return official_cluster_modes(torch.cat(modes, 1), disp, **knobs, check_values=False)
+    return official_cluster_modes(torch.cat(modes, 1), disp, **knobs._asdict(), check_values=False)
 
 
 def _target_device(
-    members: list[Tensor], disp: Tensor, eps: float, split_rounds: int, knobs: dict
+    members: list[Tensor], disp: Tensor, eps: float, split_rounds: int, knobs: ClusterKnobs
 ) -> Tensor:
     """:func:`official_target` on the accelerator's schedule, for members of one dtype: per
     row chunk (:data:`midas_loss.kernels.chunks.OFFICIAL_DEVICE_ELEMENTS` volume elements of all
@@ -165,7 +151,7 @@ def _target_device(
     batch, num_bins, height, width = members[0].shape
     dtype, device = members[0].dtype, members[0].device
     cdtype = compute_dtype(dtype)
-    rounds, count = knobs["rounds"], len(members)
+    rounds, count = knobs.rounds, len(members)
     num = count * split_rounds
     out = torch.empty(batch, rounds, 3, height, width, dtype=dtype, device=device)
     if out.numel() == 0:
@@ -188,6 +174,6 @@ def _target_device(
         modes = modes.view(split_rounds, 3, count, n).permute(1, 2, 0, 3)  # points m * R + k
         w, mu, b = modes.reshape(3, num, n).unbind(0)
         label = disp[bs, rs].reshape(-1).to(cdtype)
-        res = cluster_device(w, mu, b, label, **knobs, power=power, levels=SUM_LEVELS)
+        res = cluster_device(w, mu, b, label, knobs, power=power, levels=SUM_LEVELS)
         out[bs, :, :, rs] = res.view(rounds, 3, nb, nr, width).permute(2, 0, 1, 3, 4)
     return out
