@@ -37,7 +37,7 @@ def test_config_defaults_lower_case_and_errors() -> None:
     assert midas_config(None) is None
     with pytest.raises(ValueError, match=r"MIDAS: expected keys among .* got unknown \['CACHE'\]"):
         midas_config({"CACHE": "/c"})
-    with pytest.raises(ValueError, match=r"MIDAS.CACHE_DIR: expected the target cache folder, got None"):
+    with pytest.raises(ValueError, match=r"MIDAS.CACHE_DIR: expected the target cache folder \(or MIDAS.ONLINE_ENSEMBLE\), got None"):
         midas_config({"PRESET": "paper"})
     with pytest.raises(ValueError, match=r"MIDAS.PRESET: expected one of 'paper', 'official', got 'x'"):
         midas_config({"CACHE_DIR": "/c", "PRESET": "x"})
@@ -45,6 +45,80 @@ def test_config_defaults_lower_case_and_errors() -> None:
         midas_config({"CACHE_DIR": "/c", "SELF_TEST_SIZE": 64})
     with pytest.raises(ValueError, match=r"MODEL.NAME: MIDAS supports PSMNet, GwcNet, MSNet2D, MSNet3D, IGEV"):
         model_spec("STTR")
+
+
+def test_online_config_keys() -> None:
+    cfg = midas_config({"ONLINE_ENSEMBLE": "ens.py:members", "online_precision": "bf16"})
+    assert cfg is not None and cfg.online and cfg.cache_dir is None
+    assert (cfg.online_precision, cfg.online_normalize) == ("bf16", "imagenet")
+    assert not midas_config({"CACHE_DIR": "/c"}).online  # type: ignore[union-attr]
+    with pytest.raises(ValueError, match=r"MIDAS: expected one of CACHE_DIR .* got both: '/c' and 'e.py:m'"):
+        midas_config({"CACHE_DIR": "/c", "ONLINE_ENSEMBLE": "e.py:m"})
+    with pytest.raises(ValueError, match=r"MIDAS.ONLINE_ENSEMBLE: expected an ensemble spec .* got 'ens.py'"):
+        midas_config({"ONLINE_ENSEMBLE": "ens.py"})
+    with pytest.raises(ValueError, match=r"MIDAS.ONLINE_NORMALIZE: expected only with MIDAS.ONLINE_ENSEMBLE"):
+        midas_config({"CACHE_DIR": "/c", "ONLINE_NORMALIZE": "unit"})
+    with pytest.raises(ValueError, match=r"MIDAS.ONLINE_PRECISION: expected one of 'fp32', 'bf16', 'fp16', got 'x'"):
+        midas_config({"ONLINE_ENSEMBLE": "e.py:m", "ONLINE_PRECISION": "x"})
+
+
+def test_input_map_undoes_the_configs_normalisation() -> None:
+    from midas_loss.io.images import image_to_tensor
+    from midas_loss.openstereo.online import input_map
+
+    raw = np.random.default_rng(0).integers(0, 256, (4, 5, 3), dtype=np.uint8)
+    x = torch.from_numpy(raw).permute(2, 0, 1).float()[None]
+    norm = {"NAME": "NormalizeImage", "MEAN": [0.4, 0.5, 0.6], "STD": [0.2, 0.3, 0.25]}
+    cases = {
+        "none": ([], x),
+        "NormalizeImage": ([norm], (x / 255 - torch.tensor(norm["MEAN"]).view(3, 1, 1)) / torch.tensor(norm["STD"]).view(3, 1, 1)),
+        "NormalizeToMinusOneOne": ([{"NAME": "NormalizeToMinusOneOne"}], 2 * x / 255 - 1),
+    }
+    for what, (transforms, student) in cases.items():
+        for normalize in ("imagenet", "unit"):
+            scale, shift = input_map([{"NAME": "ToTensor"}, *transforms], normalize)
+            torch.testing.assert_close(student * scale + shift, image_to_tensor(raw, normalize)[None],  # type: ignore[arg-type]
+                                       atol=1e-5, rtol=0, msg=f"{what}, {normalize}")
+
+
+def test_clean_twin_replays_the_geometry_without_the_jitter() -> None:
+    import random
+
+    from midas_loss.openstereo.online import CLEAN_LEFT, CLEAN_RIGHT, CleanTwin
+
+    class StereoColorJitter:
+        def __call__(self, s: dict) -> dict:
+            f = np.random.uniform(0.5, 0.8)  # noqa: NPY002
+            return {**s, "left": s["left"] * f, "right": s["right"] * f}
+
+    class RandomCrop:
+        def __call__(self, s: dict) -> dict:
+            y, x = random.randint(0, 6), int(np.random.randint(0, 10))  # noqa: NPY002
+            return {k: v[y : y + 4, x : x + 6] for k, v in s.items()}
+
+    class RandomFlip:  # named keys only
+        def __call__(self, s: dict) -> dict:
+            return {**s, **{k: s[k][::-1] for k in ("left", "right", "disp")}} if np.random.rand() < 0.5 else s  # noqa: NPY002
+
+    class Compose:
+        def __init__(self, transforms: list) -> None:
+            self.transforms = transforms
+
+        def __call__(self, s: dict) -> dict:
+            for t in self.transforms:
+                s = t(s)
+            return s
+
+    img = np.arange(10 * 16 * 3, dtype=np.float32).reshape(10, 16, 3) + 1
+    twin = CleanTwin(Compose([StereoColorJitter(), RandomFlip(), RandomCrop()]))
+    np.random.seed(0)  # noqa: NPY002
+    for _ in range(6):
+        out = twin({"left": img.copy(), "right": img.copy() + 1, "disp": img[..., 0].copy()})
+        ratio = out["left"] / out[CLEAN_LEFT]
+        assert np.allclose(ratio, ratio.flat[0]) and 0.5 <= ratio.flat[0] <= 0.8
+        assert np.array_equal(out[CLEAN_RIGHT], out[CLEAN_LEFT] + 1) and out["disp"].shape == (4, 6)
+    plain = CleanTwin(Compose([RandomCrop()]))
+    assert CLEAN_LEFT not in plain({"left": img, "right": img, "disp": img[..., 0]})
 
 
 def test_transforms_that_move_pixels_without_the_target_are_refused() -> None:

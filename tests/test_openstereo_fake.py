@@ -156,19 +156,26 @@ def test_self_test_fails_loudly_on_another_layout(tree: Path, data: dict[str, Pa
     assert self_test(model, MODELS["GwcNet"], D, (16, 32), "cpu") == [(1, D, 16, 32)] * 4
 
 
-def test_ddp_sees_every_parameter_used(tree: Path, data: dict[str, Path], tmp_path: Path) -> None:
+@pytest.mark.parametrize("targets", ["cache", "online"])
+def test_ddp_sees_every_parameter_used(tree: Path, data: dict[str, Path], tmp_path: Path, targets: str) -> None:
     """IGEV with MIDAS drops the smooth-L1 of the upsampled initial disparity; DDP without
-    find_unused_parameters must still run two steps."""
+    find_unused_parameters must still run two steps (online: the rank holds the members, which
+    DDP does not see)."""
     import torch.distributed as dist
 
+    midas = _midas(data) if targets == "cache" else {"ONLINE_ENSEMBLE": _ensemble(data, tmp_path)}
     dist.init_process_group("gloo", init_method=f"file://{tmp_path / 'pg'}", rank=0, world_size=1)
     try:
-        trainer = _trainer(data, "IGEV", _midas(data), dist=True, model={"FIND_UNUSED_PARAMETERS": False})
+        trainer = _trainer(data, "IGEV", midas, dist=True, model={"FIND_UNUSED_PARAMETERS": False})
         assert isinstance(trainer.model, torch.nn.parallel.DistributedDataParallel)
         trainer.max_iter = 2
         trainer.train_loader = [next(iter(trainer.train_loader))] * 2
         trainer.train_sampler = types.SimpleNamespace(set_epoch=lambda e: None)
         trainer.train(0)
+        if targets == "online":
+            members = trainer.model.module.get_loss.online.online.members
+            assert not any(p.requires_grad or p.grad is not None for p in members.parameters())
+            assert not any(k.startswith("members") for k in trainer.model.state_dict())
     finally:
         dist.destroy_process_group()
 
@@ -246,3 +253,106 @@ def test_two_process_ddp_step_with_the_launcher(data: dict[str, Path], tmp_path:
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     assert "Loss:" in proc.stdout and (tmp_path / "out" / "GwcNet" / "default" / "ckpt" / "checkpoint_epoch_0.pth").is_file()
     print(f"2-process DDP step: {time.monotonic() - start:.1f} s")
+
+
+# --- online targets (MIDAS: ONLINE_ENSEMBLE) ---------------------------------------------------
+
+JITTER = [{"NAME": "StereoColorJitter", "BRIGHTNESS": [0.5, 0.8]}, {"NAME": "RandomErase", "PROB": 1.0},
+          {"NAME": "RandomFlip", "PROB": 1.0}]
+
+
+def _ensemble(data: dict[str, Path], tmp: Path, num_bins: int = D) -> str:
+    """An ensemble spec of two fake GwcNet members loaded from checkpoints (weights_only)."""
+    from midas_loss.openstereo import stub_optional_models
+
+    cfg = T.write_config(tmp / "member.yaml", "GwcNet", data["root"], max_disp=num_bins)
+    stub_optional_models()
+    import stereo.modeling.models.gwcnet.gwcnet as gw
+    from stereo.utils import common_utils
+
+    paths = []
+    for seed in (0, 1):
+        torch.manual_seed(seed)
+        net = gw.GwcNet(common_utils.to_attr(common_utils.config_loader(str(cfg))).MODEL)
+        torch.save({"model_state": net.state_dict()}, tmp / f"m{seed}.pth")
+        paths.append(str(tmp / f"m{seed}.pth"))
+    spec = tmp / "online_ensemble.py"
+    spec.write_text(
+        "from midas_loss.openstereo import member\n"
+        f"def members():\n    return [member({str(cfg)!r}, p, repo={str(T.FAKE_TREE)!r}, force=True) for p in {paths!r}]\n"
+    )
+    return f"{spec}:members"
+
+
+def _jitter_first(cfg: Path) -> None:
+    """Upstream's order: photometric and geometric transforms on the full image, then the crop."""
+    import yaml
+
+    c = yaml.safe_load(cfg.read_text())
+    c["DATA_CONFIG"]["DATA_TRANSFORM"]["TRAINING"][:0] = JITTER
+    cfg.write_text(yaml.safe_dump(c))
+
+
+def test_training_step_with_online_targets(tree: Path, data: dict[str, Path], tmp_path: Path,
+                                           capsys: pytest.CaptureFixture[str]) -> None:
+    from midas_loss import OnlineTarget
+    from midas_loss.openstereo.online import CLEAN_LEFT, CLEAN_RIGHT
+
+    spec = _ensemble(data, tmp_path)
+    cfg = T.write_config(tmp_path / "online.yaml", "PSMNet", data["root"], max_disp=D, midas={"ONLINE_ENSEMBLE": spec})
+    _jitter_first(cfg)
+    prepare(str(T.FAKE_TREE), str(cfg), force=True, cpu=True, data_paths={"SceneFlowDataset": str(data["root"])})
+    note = capsys.readouterr().out
+    assert "geometric transforms allowed (RandomCrop, RandomFlip)" in note
+    assert "members see un-jittered copies (before StereoColorJitter, RandomErase)" in note
+    import stereo.modeling
+    from stereo.utils import common_utils
+
+    cfgs = common_utils.to_attr(common_utils.config_loader(str(cfg)))
+    for info in cfgs.DATA_CONFIG.DATA_INFOS:
+        info.DATA_PATH = str(data["root"])
+    args = types.SimpleNamespace(dist_mode=False, workers=0, run_mode="train")
+    trainer = stereo.modeling.build_trainer(args, cfgs, 0, 0, logging.getLogger("fake_os"), None)
+    inner = trainer.model
+    assert set(inner.state_dict()) == set(type(inner)(cfgs.MODEL).state_dict())  # members not in it
+    online = inner.get_loss.online
+    seen = _spy(trainer)
+    before = [p.detach().clone() for p in trainer.model.parameters()]
+    trainer.train(0)
+    (batch, loss), = seen
+    assert TARGET_KEY not in batch and torch.isfinite(loss) and float(loss) > 0
+    assert any(not torch.equal(a, p) for a, p in zip(before, trainer.model.parameters(), strict=True))
+    # the members saw the un-jittered copy: flipped and cropped like the jittered left, one
+    # brightness factor per sample apart (ImageNet-normalised in this config)
+    mean, std = torch.tensor(T.IMAGENET["MEAN"]).view(3, 1, 1), torch.tensor(T.IMAGENET["STD"]).view(3, 1, 1)
+    for i in range(2):
+        raw_j, raw_c = batch["left"][i] * std + mean, batch[CLEAN_LEFT][i] * std + mean
+        ratio = raw_j[raw_c > 0.05] / raw_c[raw_c > 0.05]
+        assert 0.5 <= float(ratio.mean()) <= 0.8 and float(ratio.std()) < 1e-4
+    assert not torch.equal(batch["right"], batch[CLEAN_RIGHT])  # erased and jittered
+    # the target is OnlineTarget's on the clean pair (identity input map here), members frozen
+    want = OnlineTarget(list(online.online.members), num_bins=D, target=online.online.target)(
+        batch[CLEAN_LEFT], batch[CLEAN_RIGHT], batch["disp"])
+    got = online(batch)
+    assert got.shape[:3] == (2, want.shape[1] or 1, 3) and got.shape[3:] == (16, 32)
+    torch.testing.assert_close(got[:, : want.shape[1]], want, atol=1e-4, rtol=0)
+    assert all(p.grad is None and not p.requires_grad for m in online.online.members for p in m.parameters())
+
+
+def test_online_refusals(tree: Path, data: dict[str, Path], tmp_path: Path) -> None:
+    wrong = tmp_path / "wrong_d.py"
+    wrong.write_text(
+        "import torch\nfrom torch import nn\n"
+        "class M(nn.Module):\n    def forward(self, left, right):\n"
+        "        return torch.softmax(torch.zeros(left.shape[0], 4, *left.shape[2:]), 1)\n"
+        "def members():\n    return [M()]\n"
+    )
+    with pytest.raises(ValueError, match=r"MIDAS.ONLINE_ENSEMBLE: expected members with D = MODEL.MAX_DISP = 8 "
+                                         r"bins, .*wrong_d.py:members gives 4"):
+        _trainer(data, "GwcNet", {"ONLINE_ENSEMBLE": f"{wrong}:members"})
+    T.use_tree(T.FAKE_TREE)
+    with pytest.raises(ValueError, match=r"with MIDAS.ONLINE_ENSEMBLE, got unknown \['Mystery'\]"):
+        _trainer(data, "GwcNet", {"ONLINE_ENSEMBLE": f"{wrong}:members"}, extra_train=[{"NAME": "Mystery"}])
+    T.use_tree(T.FAKE_TREE)
+    with pytest.raises(ValueError, match=r"MIDAS: expected one of CACHE_DIR .* and ONLINE_ENSEMBLE .*got both"):
+        _trainer(data, "GwcNet", {"ONLINE_ENSEMBLE": f"{wrong}:members", "CACHE_DIR": str(data["cache"])})

@@ -202,3 +202,52 @@ def test_two_process_gloo_ddp_step(checkout: Path, tmp_path: Path) -> None:
     assert len(ckpts) == 1, log
     logs = "".join(p.read_text() for p in (tmp_path / "out").rglob("train_*.log"))
     assert "Loss:" in logs and "metrics" in logs, logs[-3000:]
+
+
+def test_one_step_with_online_targets(tree: Path, tmp_path: Path) -> None:
+    """GwcNet trained against targets built in the step by two GwcNet members (random weights,
+    loaded from checkpoints with weights_only=True), with upstream's StereoColorJitter,
+    RandomErase and RandomScale before the crop: refused with a cache, allowed online; the
+    members see the un-jittered copy."""
+    from midas_loss.openstereo import member
+    from midas_loss.openstereo.models import MODELS
+    from midas_loss.openstereo.online import CLEAN_LEFT, CLEAN_RIGHT
+
+    root, _ = _data(tmp_path, "GwcNet")
+    src, _, _, max_disp, _ = CASES["GwcNet"]
+    m_cfg = tmp_path / "member.yaml"
+    base = yaml.safe_load((tree / src).read_text())
+    base["MODEL"]["MAX_DISP"] = max_disp
+    m_cfg.write_text(yaml.safe_dump(base))
+    member(str(m_cfg), None, repo=str(tree))  # imports the model module (stand-ins included)
+    net_cls = importlib.import_module(MODELS["GwcNet"].trainer_module).__all__["GwcNet"]
+    from easydict import EasyDict
+    from stereo.utils import common_utils
+
+    paths = []
+    for seed in (0, 1):
+        torch.manual_seed(seed)
+        net = net_cls(EasyDict(common_utils.config_loader(str(m_cfg))).MODEL)
+        torch.save({"model_state": net.state_dict()}, tmp_path / f"m{seed}.pth")
+        paths.append(str(tmp_path / f"m{seed}.pth"))
+    ens = tmp_path / "ensemble.py"
+    ens.write_text("from midas_loss.openstereo import member\n"
+                   f"def members():\n    return [member({str(m_cfg)!r}, p, repo={str(tree)!r}) for p in {paths!r}]\n")
+    cfg = _config(tree, tmp_path, "GwcNet", root, {"ONLINE_ENSEMBLE": f"{ens}:members"})
+    data = yaml.safe_load(cfg.read_text())
+    data["DATA_CONFIG"]["DATA_TRANSFORM"]["TRAINING"][:0] = [
+        {"NAME": "StereoColorJitter", "BRIGHTNESS": [0.6, 1.4], "CONTRAST": [0.6, 1.4], "SATURATION": [0, 1.4],
+         "HUE": 0.5, "ASYMMETRIC_PROB": 0.2},
+        {"NAME": "RandomErase", "PROB": 0.5, "MAX_TIME": 2, "BOUNDS": [10, 20]},
+        {"NAME": "RandomScale", "SIZE": list(CASES["GwcNet"][2]), "MIN_SCALE": 0.0, "MAX_SCALE": 0.3,
+         "SCALE_PROB": 1.0, "STRETCH_PROB": 0.0},
+    ]
+    cfg.write_text(yaml.safe_dump(data))
+    trainer = _trainer(tree, cfg, root)
+    online = trainer.model.get_loss.online  # _step replaces get_loss by a spy
+    batch, loss = _step(trainer)
+    assert TARGET_KEY not in batch and torch.isfinite(loss) and float(loss) > 0
+    assert batch[CLEAN_LEFT].shape == batch["left"].shape and batch[CLEAN_RIGHT].shape == batch["right"].shape
+    target = online(batch)
+    assert target.shape[0] == 2 and target.shape[2:] == (3, *batch["disp"].shape[-2:])
+    assert all(torch.isfinite(p.grad).all() for p in trainer.model.parameters() if p.grad is not None)

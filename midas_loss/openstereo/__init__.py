@@ -16,6 +16,8 @@ quarter-resolution initial distribution against the target brought to that grid)
 * :mod:`~midas_loss.openstereo.capture`: head capture returned in the output, DME, self-test.
 * :mod:`~midas_loss.openstereo.loss`: the loss that replaces ``get_loss``.
 * :mod:`~midas_loss.openstereo.data`: the SceneFlow data set with cached targets.
+* :mod:`~midas_loss.openstereo.online`: targets built in the training step
+  (``MIDAS: ONLINE_ENSEMBLE``), the un-jittered copy the members see.
 * :mod:`~midas_loss.openstereo.trainers`: registration, CPU/gloo runs.
 * :mod:`~midas_loss.openstereo.member`: OpenStereo checkpoints as ``midas-loss generate``
   ensemble members.

@@ -10,6 +10,13 @@ Example (keys are upper case like the rest of an OpenStereo config; lower case i
         NUM_SLOTS: 5                             # pad every target to K slots (optional)
         SELF_TEST_SIZE: [256, 512]               # start-up self-test input (optional)
 
+or, instead of ``CACHE_DIR``, targets built in the training step (docs/online.md)::
+
+    MIDAS:
+        ONLINE_ENSEMBLE: ensemble.py:members     # an ensemble spec, as generate --ensemble
+        ONLINE_PRECISION: fp32                   # fp32 | bf16 | fp16: the members' autocast
+        ONLINE_NORMALIZE: imagenet               # imagenet | unit: the members' input
+
 Without the section, training is upstream's.
 """
 
@@ -21,14 +28,20 @@ from collections.abc import Mapping
 from typing import Any, Literal
 
 from ..core.checks import check_choice, check_number
+from ..offline.inference import PRECISIONS
 from ..presets import PRESETS
 
-__all__ = ["ESTIMATORS", "MidasConfig", "attr_dict", "midas_config"]
+__all__ = ["ESTIMATORS", "NORMALIZATIONS", "MidasConfig", "attr_dict", "midas_config"]
 
 Estimator = Literal["dme", "soft_argmin"]
 #: The ``ESTIMATOR`` choices.
 ESTIMATORS: tuple[str, ...] = ("dme", "soft_argmin")
-_KEYS = ("CACHE_DIR", "PRESET", "HEAD_WEIGHTS", "ESTIMATOR", "NUM_SLOTS", "SELF_TEST_SIZE")
+#: The ``ONLINE_NORMALIZE`` choices (what ``midas-loss generate --normalize`` feeds members).
+NORMALIZATIONS: tuple[str, ...] = ("imagenet", "unit")
+_KEYS = (
+    "CACHE_DIR", "ONLINE_ENSEMBLE", "ONLINE_PRECISION", "ONLINE_NORMALIZE", "PRESET", "HEAD_WEIGHTS",
+    "ESTIMATOR", "NUM_SLOTS", "SELF_TEST_SIZE",
+)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -37,7 +50,13 @@ class MidasConfig:
 
     Attributes:
         cache_dir: Folder of the target cache (``midas-loss generate --out``), mirroring the
-            data set's disparity paths relative to its ``DATA_PATH``.
+            data set's disparity paths relative to its ``DATA_PATH``; None with online targets.
+        online_ensemble: Ensemble spec (``path/file.py:fn`` or ``module:fn``, as
+            :func:`midas_loss.offline.ensemble.load_ensemble` resolves) whose members build the
+            targets in the training step; None with a cache. Exactly one of the two is set.
+        online_precision: The members' autocast with online targets (``fp32``: none).
+        online_normalize: The members' input with online targets: ``imagenet`` (the default of
+            ``midas-loss generate``) or ``unit`` (RGB in [0, 1]).
         preset: Valid-pixel rule of the loss, ``"paper"`` or ``"official"``.
         head_weights: Weight of each captured head (None: the upstream deep-supervision weights).
         estimator: Disparity at evaluation: ``"dme"`` (from the final volume) or
@@ -47,12 +66,20 @@ class MidasConfig:
         self_test_size: (H, W) of the start-up self-test input (None: the training crop).
     """
 
-    cache_dir: str
+    cache_dir: str | None
     preset: str = "paper"
     head_weights: tuple[float, ...] | None = None
     estimator: Estimator = "soft_argmin"
     num_slots: int | None = None
     self_test_size: tuple[int, int] | None = None
+    online_ensemble: str | None = None
+    online_precision: str = "fp32"
+    online_normalize: str = "imagenet"
+
+    @property
+    def online(self) -> bool:
+        """Targets built in the training step (``ONLINE_ENSEMBLE``) rather than read."""
+        return self.online_ensemble is not None
 
 
 def _pair(name: str, value: Any) -> tuple[int, int] | None:
@@ -70,8 +97,9 @@ def midas_config(section: Mapping[str, Any] | None) -> MidasConfig | None:
 
     Raises:
         TypeError: The section is not a mapping, or a value has the wrong type.
-        ValueError: Unknown keys, a missing ``CACHE_DIR``, or a value out of its range; the
-            message names the key (``MIDAS.KEY``), what was expected and what was given.
+        ValueError: Unknown keys, neither or both of ``CACHE_DIR`` and ``ONLINE_ENSEMBLE``,
+            or a value out of its range; the message names the key (``MIDAS.KEY``), what was
+            expected and what was given.
     """
     if section is None:
         return None
@@ -81,9 +109,27 @@ def midas_config(section: Mapping[str, Any] | None) -> MidasConfig | None:
     unknown = sorted(set(values) - set(_KEYS))
     if unknown:
         raise ValueError(f"MIDAS: expected keys among {', '.join(_KEYS)}, got unknown {unknown}")
-    cache = values.get("CACHE_DIR")
-    if not isinstance(cache, (str, os.PathLike)) or not os.fspath(cache):
-        raise ValueError(f"MIDAS.CACHE_DIR: expected the target cache folder, got {cache!r}")
+    cache, online = values.get("CACHE_DIR"), values.get("ONLINE_ENSEMBLE")
+    if cache is not None and online is not None:
+        raise ValueError(
+            "MIDAS: expected one of CACHE_DIR (targets read from the cache) and ONLINE_ENSEMBLE "
+            f"(targets built in the training step), got both: {cache!r} and {online!r}"
+        )
+    if online is not None:
+        if not isinstance(online, str) or ":" not in online:
+            raise ValueError(
+                "MIDAS.ONLINE_ENSEMBLE: expected an ensemble spec 'path/to/file.py:fn' or "
+                f"'package.module:fn', got {online!r}"
+            )
+    elif not isinstance(cache, (str, os.PathLike)) or not os.fspath(cache):
+        raise ValueError(
+            f"MIDAS.CACHE_DIR: expected the target cache folder (or MIDAS.ONLINE_ENSEMBLE), got {cache!r}"
+        )
+    for key in ("ONLINE_PRECISION", "ONLINE_NORMALIZE"):
+        if online is None and key in values:
+            raise ValueError(f"MIDAS.{key}: expected only with MIDAS.ONLINE_ENSEMBLE, got it with CACHE_DIR")
+    precision = str(check_choice("MIDAS.ONLINE_PRECISION", values.get("ONLINE_PRECISION", "fp32"), PRECISIONS))
+    normalize = str(check_choice("MIDAS.ONLINE_NORMALIZE", values.get("ONLINE_NORMALIZE", "imagenet"), NORMALIZATIONS))
     preset = str(check_choice("MIDAS.PRESET", values.get("PRESET", "paper"), PRESETS))
     estimator = str(check_choice("MIDAS.ESTIMATOR", values.get("ESTIMATOR", "soft_argmin"), ESTIMATORS))
     weights = values.get("HEAD_WEIGHTS")
@@ -100,12 +146,15 @@ def midas_config(section: Mapping[str, Any] | None) -> MidasConfig | None:
     if slots is not None:
         slots = int(check_number("MIDAS.NUM_SLOTS", slots, minimum=1, integer=True))
     return MidasConfig(
-        cache_dir=os.fspath(cache),
+        cache_dir=None if cache is None else os.fspath(cache),
         preset=preset,
         head_weights=weights,
         estimator=estimator,  # type: ignore[arg-type]
         num_slots=slots,
         self_test_size=_pair("MIDAS.SELF_TEST_SIZE", values.get("SELF_TEST_SIZE")),
+        online_ensemble=online,
+        online_precision=precision,
+        online_normalize=normalize,
     )
 
 

@@ -30,6 +30,7 @@ from ..io import CacheFileError, load_target, read_metadata, read_target_shape
 from ..io.algorithm import algorithm_problem
 from .config import MidasConfig
 from .loss import TARGET_KEY
+from .online import CleanTwin, check_online_transforms
 
 __all__ = [
     "ALIGNED_TRANSFORMS",
@@ -182,7 +183,9 @@ class _WithGrid:
 
 
 def target_dataset(base: type, config: MidasConfig, num_bins: int) -> type:
-    """A subclass of OpenStereo's ``SceneFlowDataset`` that also yields the cached targets.
+    """A subclass of OpenStereo's ``SceneFlowDataset`` that also yields the cached targets
+    (with ``MIDAS.ONLINE_ENSEMBLE``: no target, the un-jittered images when the pipeline
+    jitters, see :mod:`midas_loss.openstereo.online`).
 
     Args:
         base: OpenStereo's class (``stereo.datasets.__all__["SceneFlowDataset"]``).
@@ -198,7 +201,10 @@ def target_dataset(base: type, config: MidasConfig, num_bins: int) -> type:
 
         def __init__(self, data_info: Any, data_cfg: Any, mode: str) -> None:
             super().__init__(data_info, data_cfg, mode)
-            self.midas_targets = mode == "training" and self.transform is not None
+            self.midas_targets = mode == "training" and self.transform is not None and not config.online
+            if mode == "training" and self.transform is not None and config.online:
+                check_online_transforms([type(t).__name__ for t in getattr(self.transform, "transforms", [])])
+                self.transform = CleanTwin(self.transform)  # targets are built in the training step
             if self.midas_targets:
                 check_transforms([type(t).__name__ for t in getattr(self.transform, "transforms", [])])
                 self.transform = _WithGrid(self.transform)
@@ -206,7 +212,7 @@ def target_dataset(base: type, config: MidasConfig, num_bins: int) -> type:
                     check_cache(self.midas_cache_file(0), num_bins)
 
         def midas_cache_file(self, idx: int) -> str:
-            return cache_file_for(self.midas.cache_dir, self.root, self.data_list[idx][2])
+            return cache_file_for(str(self.midas.cache_dir), self.root, self.data_list[idx][2])
 
         def __getitem__(self, idx: int) -> dict[str, Any]:
             sample = super().__getitem__(idx)

@@ -4,7 +4,8 @@
 ``total = sum_h w_h CE_h + kept + 0 * sum(replaced outputs)``:
 
 * ``CE_h``: :func:`midas_loss.mixture_laplacian_ce` of head ``h``'s logits (``log_softmax``)
-  against the cached target, on upstream's mask ``0 < disp < MAX_DISP`` (and the preset's
+  against the cached target (or the one built from the batch with ``MIDAS.ONLINE_ENSEMBLE``,
+  :mod:`midas_loss.openstereo.online`), on upstream's mask ``0 < disp < MAX_DISP`` (and the preset's
   rule), in float32 with autocast off, whatever AMP does to the forward: no NaN from a
   float16 ``log`` or ``softmax``. IGEV's quarter-resolution head is compared with the target
   brought to its grid by :func:`midas_loss.downsample_target` (bins summed in groups of 4,
@@ -62,6 +63,9 @@ class MidasLoss:
         config: The ``MIDAS:`` section.
         max_disp: ``MODEL.MAX_DISP``.
         upstream: The model's own ``get_loss`` (called for the kept terms only).
+        online: With ``MIDAS.ONLINE_ENSEMBLE``, what builds the batch's target from the batch
+            (:class:`midas_loss.openstereo.online.OnlineTargets`); None: the target comes
+            with the batch, read from the cache.
 
     Shape:
         - model_preds[LOGITS_KEY]: list of (B, D, H, W), D = max_disp // scale
@@ -69,7 +73,12 @@ class MidasLoss:
     """
 
     def __init__(
-        self, spec: ModelSpec, config: MidasConfig, max_disp: int, upstream: UpstreamLoss
+        self,
+        spec: ModelSpec,
+        config: MidasConfig,
+        max_disp: int,
+        upstream: UpstreamLoss,
+        online: Callable[[Mapping[str, Any]], Tensor] | None = None,
     ) -> None:
         weights = config.head_weights if config.head_weights is not None else spec.weights
         if len(weights) != spec.heads:
@@ -91,6 +100,7 @@ class MidasLoss:
         self.max_disp = int(max_disp)
         self.weights = tuple(float(w) for w in weights)
         self.upstream = upstream
+        self.online = online
 
     def _target(self, target: Tensor, mask: Tensor) -> tuple[Tensor, Tensor | None, Tensor | None]:
         """(target, disp-or-None, mask-or-None) at the heads' resolution."""
@@ -110,7 +120,7 @@ class MidasLoss:
                 f"{self.spec.name}: expected {self.spec.heads} captured heads in the output "
                 f"under {LOGITS_KEY!r}, got {got}; was the forward run with gradients enabled?"
             )
-        if TARGET_KEY not in input_data:
+        if TARGET_KEY not in input_data and self.online is None:
             raise KeyError(
                 f"input_data: expected the cached target under {TARGET_KEY!r}; the training "
                 "data set must be the MIDAS one (started through midas_loss.openstereo.train)"
@@ -120,7 +130,8 @@ class MidasLoss:
         with torch.autocast(device_type=device.type, enabled=False):
             gt = disp.float()
             mask = (gt < self.max_disp) & (gt > 0)
-            target, tdisp, tmask = self._target(input_data[TARGET_KEY].to(device).float(), mask)
+            built = input_data[TARGET_KEY] if self.online is None else self.online(input_data)
+            target, tdisp, tmask = self._target(built.to(device).float(), mask)
             if self.spec.scale == 1:
                 tdisp = gt
             ce = mixture_laplacian_ce(

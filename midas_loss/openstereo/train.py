@@ -31,6 +31,7 @@ from types import ModuleType
 from typing import Any
 
 from .config import midas_config
+from .online import online_note
 from .trainers import cpu_process, register
 from .upstream import PINNED_COMMIT, add_to_path, check_checkout, stub_optional_models
 
@@ -102,7 +103,8 @@ def load_entry_point(root: str) -> ModuleType:
 
 def prepare(root: str, cfg_file: str, *, force: bool = False, cpu: bool = False, stubs: bool = True,
             data_paths: dict[str, str] | None = None) -> list[str]:
-    """Everything but running: check, stub, import, read ``MIDAS:``, register.
+    """Everything but running: check, stub, import, read ``MIDAS:``, register; with
+    ``MIDAS.ONLINE_ENSEMBLE``, print (rank 0) what the online targets allow and see.
 
     Returns:
         What was registered (see :func:`~midas_loss.openstereo.trainers.register`).
@@ -118,7 +120,11 @@ def prepare(root: str, cfg_file: str, *, force: bool = False, cpu: bool = False,
     if data_paths:
         importlib.import_module("cfgs.data_basic").DATA_PATH_DICT.update(data_paths)
     midas = midas_config(cfgs.get("MIDAS"))
-    return register(cfgs, midas, cpu=cpu)
+    done = register(cfgs, midas, cpu=cpu)
+    if midas is not None and midas.online and int(os.environ.get("RANK", "0")) == 0:
+        names = [str(t.get("NAME")) for t in cfgs["DATA_CONFIG"]["DATA_TRANSFORM"].get("TRAINING") or []]
+        print("midas_loss.openstereo: " + online_note(names, str(midas.online_ensemble)), flush=True)
+    return done
 
 
 def main(argv: Sequence[str] | None = None) -> None:

@@ -10,6 +10,8 @@ OpenStereo file changes.
   ``build_model`` attaches the head capture (:func:`midas_loss.openstereo.capture.attach`),
   replaces the model's ``get_loss`` (:class:`midas_loss.openstereo.loss.MidasLoss`) and runs the
   start-up self-test, before upstream's own ``build_model`` (device, SyncBN, DDP, weights).
+  With ``MIDAS.ONLINE_ENSEMBLE`` it also loads the members on this rank's device (frozen,
+  held by the loss, not by the model: no DDP gradients, checkpoints stay upstream's).
 * ``cpu=True`` (tests, machines without CUDA) makes every trainer run on the CPU: the device
   is ``cpu`` instead of ``cuda:LOCAL_RANK`` and DDP is built without ``device_ids``.
 """
@@ -30,6 +32,7 @@ from .config import MidasConfig
 from .data import pad_collate, target_dataset
 from .loss import MidasLoss
 from .models import ModelSpec, model_spec
+from .online import OnlineTargets, check_online_transforms, load_members
 
 __all__ = ["cpu_process", "midas_trainer", "register", "training_size"]
 
@@ -87,10 +90,15 @@ def training_size(cfgs: Mapping[str, Any]) -> tuple[int, int] | None:
 
 def _prepare(model: nn.Module, spec: ModelSpec, midas: MidasConfig, cfgs: Any, device: Any) -> None:
     max_disp = int(cfgs["MODEL"]["MAX_DISP"])
-    loss = MidasLoss(spec, midas, max_disp, model.get_loss)  # type: ignore[arg-type]
+    size = midas.self_test_size or training_size(cfgs) or (256, 512)
+    online = None
+    if midas.online:  # every rank holds the members (frozen, outside the model and its state dict)
+        members = load_members(midas, max_disp, device, size)
+        transforms = cfgs["DATA_CONFIG"]["DATA_TRANSFORM"].get("TRAINING") or []
+        online = OnlineTargets(members, midas, max_disp, transforms)
+    loss = MidasLoss(spec, midas, max_disp, model.get_loss, online)  # type: ignore[arg-type]
     attach(model, spec, estimator=midas.estimator)
     model.get_loss = loss  # type: ignore[method-assign]
-    size = midas.self_test_size or training_size(cfgs) or (256, 512)
     model.to(device)
     self_test(model, spec, max_disp, size, device)
 
@@ -140,7 +148,8 @@ def register(cfgs: Mapping[str, Any], midas: MidasConfig | None, *, cpu: bool = 
 
     Raises:
         ValueError: ``MIDAS:`` with an unsupported model, DME for a model whose final
-            disparity has no volume, or weights of the wrong length.
+            disparity has no volume, weights of the wrong length, or (online targets) a
+            transform the plug-in does not know.
     """
     modeling = sys.modules["stereo.modeling"]
     datasets = sys.modules["stereo.datasets"]
@@ -152,6 +161,9 @@ def register(cfgs: Mapping[str, Any], midas: MidasConfig | None, *, cpu: bool = 
                 f"MIDAS.ESTIMATOR: {name}'s final disparity does not come from a volume, "
                 "so DME cannot replace it; use soft_argmin"
             )
+        if midas.online:  # before any member is loaded
+            transforms = cfgs["DATA_CONFIG"]["DATA_TRANSFORM"].get("TRAINING") or []
+            check_online_transforms([str(t.get("NAME")) for t in transforms])
         weights = midas.head_weights or spec.weights
         if len(weights) != spec.heads:
             raise ValueError(

@@ -94,3 +94,31 @@ class RightTopPad:
             sample[k] = np.pad(sample[k], ((th - h, 0), (0, tw - w), (0, 0)), "edge")
         sample["disp"] = np.pad(sample["disp"], ((th - h, 0), (0, tw - w)), "constant")
         return sample
+
+
+class StereoColorJitter:
+    """Photometric: one brightness factor per sample (global numpy RNG), both images."""
+
+    def __init__(self, config):
+        self.brightness = list(config.BRIGHTNESS)
+
+    def __call__(self, sample):
+        f = np.random.uniform(*self.brightness)  # noqa: NPY002
+        for k in ("left", "right"):
+            sample[k] = sample[k] * f
+        return sample
+
+
+class RandomErase:
+    """Photometric: a rectangle of the right image set to its mean colour, in place."""
+
+    def __init__(self, config):
+        self.prob = config.PROB
+
+    def __call__(self, sample):
+        img = sample["right"]
+        if np.random.rand() < self.prob:  # noqa: NPY002
+            h, w = img.shape[:2]
+            y, x = np.random.randint(0, h // 2), np.random.randint(0, w // 2)  # noqa: NPY002
+            img[y : y + h // 4, x : x + w // 4, :] = img.reshape(-1, 3).mean(0)
+        return sample
