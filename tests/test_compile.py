@@ -11,6 +11,7 @@ compile workers take about 25 s there); vectorization changes nothing that is te
 
 from __future__ import annotations
 
+import importlib
 import os
 import shutil
 
@@ -26,14 +27,31 @@ pytestmark = [
         reason="torch.compile (inductor) needs a C++ compiler",
     ),
     pytest.mark.filterwarnings("ignore:`torch.jit.script_method` is deprecated:DeprecationWarning"),
+    pytest.mark.filterwarnings("ignore:The distutils package is deprecated:DeprecationWarning"),
+    pytest.mark.filterwarnings("ignore:Reliance on distutils from stdlib is deprecated:UserWarning"),
 ]
 
 
+def _import_setuptools(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Import setuptools, which inductor's C++ builder imports lazily (torch.utils.cpp_extension).
+
+    On Python < 3.12, setuptools' distutils shim turns itself off for the rest of a process once
+    anything has looked up "pip" (test_wheel.py's ``importlib.util.find_spec``); importing
+    setuptools then fails ("AssertionError: .../distutils/core.py"). Only in that case, setuptools
+    is imported on the standard library's distutils instead."""
+    try:
+        importlib.import_module("torch.utils.cpp_extension")
+    except AssertionError:
+        monkeypatch.setenv("SETUPTOOLS_USE_DISTUTILS", "stdlib")
+        importlib.import_module("torch.utils.cpp_extension")
+
+
 @pytest.fixture(autouse=True)
-def _inductor_settings():
+def _inductor_settings(monkeypatch: pytest.MonkeyPatch):
     import torch._dynamo
     import torch._inductor.config as inductor
 
+    _import_setuptools(monkeypatch)
     torch._dynamo.reset()
     with inductor.patch({"cpp.vec_isa_ok": False, "compile_threads": 1}):
         yield

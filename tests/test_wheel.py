@@ -134,7 +134,12 @@ def _packages(names: list[str]) -> set[str]:
 
 
 def test_wheel_ships_the_patches_and_applies_them(tmp_path: Path) -> None:
-    for mod in ("pip", "venv", "setuptools"):
+    # setuptools first: on Python < 3.12 its distutils shim turns itself off in this process
+    # once "pip" has been looked up, and a later import of setuptools (inductor's C++ builder)
+    # then fails.
+    for mod in ("setuptools", "venv", "pip"):
+        if mod == "pip" and importlib.util.find_spec("setuptools") is not None:
+            importlib.import_module("setuptools")
         if importlib.util.find_spec(mod) is None:
             pytest.skip(f"{mod} is not available, so the wheel cannot be built and installed here")
     src, dist = tmp_path / "src", tmp_path / "dist"
