@@ -29,7 +29,7 @@ def valid_disparity(
         - disp: any
         - output: same as ``disp``
     """
-    ok = disp.isfinite() & ((disp >= 0) if allow_zero else (disp > 0))
-    if num_bins is not None:
-        ok &= disp < num_bins
-    return ok
+    low = (disp >= 0) if allow_zero else (disp > 0)  # false for NaN and -inf
+    if num_bins is None:
+        return low & disp.isfinite()
+    return low & (disp < num_bins)  # false for NaN and +inf: finite without isfinite's 4 ops
