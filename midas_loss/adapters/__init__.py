@@ -15,7 +15,8 @@
 * :mod:`~midas_loss.adapters.keys` (one cache for the three layouts of a SceneFlow copy),
   :mod:`~midas_loss.adapters.cachecheck` and :mod:`~midas_loss.adapters.startup` (refusals
   before the first step), :mod:`~midas_loss.adapters.data` (cached targets in the upstream
-  loaders), :mod:`~midas_loss.adapters.training`, :mod:`~midas_loss.adapters.member`,
+  loaders), :mod:`~midas_loss.adapters.online` (``--midas-online``: targets built in the
+  training step), :mod:`~midas_loss.adapters.training`, :mod:`~midas_loss.adapters.member`,
   :mod:`~midas_loss.adapters.upstream`, :mod:`~midas_loss.adapters.compat`: the pieces.
 * ``python -m midas_loss.adapters apply|revert|status {psmnet,gwcnet,pcwnet} PATH``: the patches
   shipped as ``midas_loss/adapters/patches`` (from the source tree's top-level ``adapters/``
@@ -28,7 +29,7 @@ The library never imports this package.
 from __future__ import annotations
 
 from .capture import VolumeCapture, capture_volumes
-from .data import collate, load_crop, target_file
+from .data import collate, load_crop, online_sample, target_file
 from .heads import (
     GWCNET_LAYOUT,
     LAYOUTS,
@@ -54,6 +55,7 @@ __all__ = [
     "check_pairing",
     "collate",
     "load_crop",
+    "online_sample",
     "pair_volumes",
     "replica_loss",
     "target_file",

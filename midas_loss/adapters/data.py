@@ -1,4 +1,5 @@
-"""Cached targets in the upstream data loaders: file names, training crops, collation."""
+"""Cached targets in the upstream data loaders: file names, training crops, collation
+(``--midas-online``'s entries: :func:`~midas_loss.adapters.online.online_sample`)."""
 
 from __future__ import annotations
 
@@ -12,8 +13,9 @@ from torch.utils.data import default_collate
 from ..core.slots import pad_slots
 from ..io.cache import load_target
 from .keys import find_target, target_file
+from .online import online_sample
 
-__all__ = ["TARGET_KEY", "collate", "load_crop", "target_file"]
+__all__ = ["TARGET_KEY", "collate", "load_crop", "online_sample", "target_file"]
 
 #: Key of the target in the dict samples of the patched GwcNet / PCWNet datasets.
 TARGET_KEY = "midas_target"
@@ -52,16 +54,17 @@ def collate(batch: list[Any]) -> Any:
     """``default_collate`` after padding the samples' targets with empty slots to one K.
 
     Samples are tuples whose 4th item is the target (PSMNet) or dicts with a ``"midas_target"``
-    entry (GwcNet, PCWNet); samples without a target are collated as they are.
+    entry (GwcNet, PCWNet); samples without a target, or with ``--midas-online``'s entries
+    (:func:`~midas_loss.adapters.online.online_sample`) in its place, are collated as they are.
 
     Shape:
         - each target: (K_i, 3, H, W)
         - collated target: (B, max K_i, 3, H, W)
     """
-    if batch and isinstance(batch[0], Mapping) and TARGET_KEY in batch[0]:
+    if batch and isinstance(batch[0], Mapping) and isinstance(batch[0].get(TARGET_KEY), Tensor):
         padded = _padded([s[TARGET_KEY] for s in batch])
         batch = [{**s, TARGET_KEY: t} for s, t in zip(batch, padded, strict=True)]
-    elif batch and isinstance(batch[0], tuple) and len(batch[0]) == 4:
+    elif batch and isinstance(batch[0], tuple) and len(batch[0]) == 4 and isinstance(batch[0][3], Tensor):
         padded = _padded([s[3] for s in batch])
         batch = [(*s[:3], t) for s, t in zip(batch, padded, strict=True)]
     return default_collate(batch)

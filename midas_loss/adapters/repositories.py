@@ -23,6 +23,7 @@ from .capture import VolumeCapture, capture_volumes
 from .compat import Undo, no_cuda, warp_with
 from .heads import GWCNET_LAYOUT, PCWNET_LAYOUT, PSMNET_LAYOUT, HeadLayout
 from .member import MemberCompat, UpstreamMember
+from .online import build_online
 from .startup import ErrorHandler, argument_problems, check_run_cache, report_error
 from .training import TrainingAdapter
 from .upstream import import_upstream, load_weights, resolve_module, upstream_path
@@ -32,6 +33,7 @@ __all__ = ["REPOSITORIES", "Repository"]
 _COMMON_FLAGS = (
     "--loss {smoothl1,midas,laplacian}  training loss (default smoothl1 = upstream, unchanged)",
     "--midas-cache DIR                  cached targets of `midas-loss generate --root DATAPATH --out DIR`",
+    "--midas-online ENSEMBLE_SPEC       build the targets in the training step (file.py:fn, as generate --ensemble)",
     "--preset {paper,official}          valid-pixel rule of --loss midas (default paper); must match the cache",
     "--midas-logits                     use the captured logits (log_softmax) in the loss",
     "--estimator {soft_argmin,dme}      disparity estimator at evaluation (default soft_argmin)",
@@ -64,7 +66,8 @@ class Repository:
         samples: How the training loader lists its samples: ``"walk"`` (PSMNet walks the
             ``--datapath`` folders) or ``"list"`` (a ``--trainlist`` file).
         unsupported_models: ``(--model value, reason)`` of networks the adapter refuses.
-        cache_datasets: ``--dataset`` values whose loader reads the cache (empty: no flag).
+        cache_datasets: ``--dataset`` values whose loader reads the cache or gives the online
+            target its inputs (empty: no flag).
         save_flag: Flag of the checkpoint folder upstream writes to without creating it.
     """
 
@@ -166,17 +169,38 @@ class Repository:
         return undo
 
     def setup(
-        self, model: nn.Module, args: Any, *, module: types.ModuleType | None = None
+        self,
+        model: nn.Module,
+        args: Any,
+        *,
+        module: types.ModuleType | None = None,
+        error: ErrorHandler | None = None,
     ) -> TrainingAdapter:
         """The :class:`~midas_loss.adapters.training.TrainingAdapter` of a patched ``main.py``
         from its parsed ``args`` (``loss``, ``estimator``, ``preset``, ``midas_logits``; for a
-        layout with residual outputs, ``midas_no_finetune`` drops their smooth-L1 terms)."""
+        layout with residual outputs, ``midas_no_finetune`` drops their smooth-L1 terms; with
+        ``midas_online``, the ensemble spec, the members are loaded here and build the targets
+        in the training step, :func:`~midas_loss.adapters.online.build_online` with
+        ``maxdisp``).
+
+        Raises:
+            ValueError: An ensemble spec that does not resolve to members (handed to ``error``
+                first, e.g. ``parser.error``).
+        """
         layout = self.layout
         drop = bool(layout.residual) and bool(getattr(args, "midas_no_finetune", False))
+        preset = getattr(args, "preset", None) or "paper"
+        spec = getattr(args, "midas_online", None) if args.loss == "midas" else None
+        online = None
+        if spec:
+            try:
+                online = build_online(spec, maxdisp=int(args.maxdisp), preset=preset)
+            except (ValueError, TypeError) as e:
+                report_error(f"--midas-online: {e}", error)
         return TrainingAdapter(
             model, layout, self.resolve(module), self.regression, self.kind,
-            loss=args.loss, estimator=args.estimator, preset=getattr(args, "preset", None) or "paper",
-            from_logits=getattr(args, "midas_logits", False), residual=not drop,
+            loss=args.loss, estimator=args.estimator, preset=preset,
+            from_logits=getattr(args, "midas_logits", False), residual=not drop, online=online,
         )
 
     def member(

@@ -3,7 +3,8 @@
 Every flag combination that cannot do what it says is refused right after the arguments are
 parsed (:func:`argument_problems`): a flag the chosen ``--loss`` does not read, a network the
 adapter cannot capture (PSMNet's ``basic``), a data set without cached targets, a checkpoint
-folder upstream writes to after the first epoch but never creates. Once the training samples are
+folder upstream writes to after the first epoch but never creates, cached and online targets
+together (``--midas-cache`` and ``--midas-online``). Once the training samples are
 listed, :func:`check_run_cache` refuses a cache that does not fit the run
 (:func:`~midas_loss.adapters.cachecheck.check_cache`). The messages name the flag, what was
 expected and what was given; the patches hand them to ``parser.error`` (exit status 2).
@@ -43,8 +44,8 @@ def argument_problems(
     """The reasons to refuse the parsed arguments of a patched ``main.py`` (empty: none).
 
     Args:
-        args: The parsed arguments (``loss``, ``midas_cache``, ``preset`` (None when not given),
-            ``midas_logits``, ``estimator``; ``midas_no_finetune``, ``model``, ``dataset`` and
+        args: The parsed arguments (``loss``, ``midas_cache``, ``midas_online`` (optional),
+            ``preset`` (None when not given), ``midas_logits``, ``estimator``; ``midas_no_finetune``, ``model``, ``dataset`` and
             the ``save_flag`` folder where the repository has them).
         title: The repository's name in the messages.
         unsupported_models: ``(--model value, reason)`` of networks the adapter cannot run.
@@ -53,14 +54,20 @@ def argument_problems(
         save_flag: The flag of a folder upstream saves into without creating it.
     """
     loss = args.loss
+    online = getattr(args, "midas_online", None)
     out: list[str] = []
-    if loss == "midas" and not args.midas_cache:
+    if loss == "midas" and not args.midas_cache and not online:
         out.append(
             "--loss midas: expected --midas-cache DIR (the folder `midas-loss generate --out DIR` "
-            "wrote), got none"
+            "wrote) or --midas-online ENSEMBLE_SPEC (targets built in the training step), got neither"
+        )
+    if args.midas_cache and online:
+        out.append(
+            f"--midas-online: cached and online targets exclude each other; expected --midas-cache DIR "
+            f"or --midas-online ENSEMBLE_SPEC, got --midas-cache {args.midas_cache} --midas-online {online}"
         )
     if loss != "midas":
-        for flag, given in (("--midas-cache", args.midas_cache), ("--preset", args.preset)):
+        for flag, given in (("--midas-cache", args.midas_cache), ("--midas-online", online), ("--preset", args.preset)):
             if given is not None:
                 out.append(f"{flag}: only --loss midas reads it, got --loss {loss} (drop {flag} or pass --loss midas)")
     if loss == "smoothl1":
@@ -77,8 +84,9 @@ def argument_problems(
             )
     dataset = getattr(args, "dataset", None)
     if loss == "midas" and cache_datasets and dataset not in cache_datasets:
+        what = "builds online targets from" if online else "reads the cached targets in"
         out.append(
-            f"--dataset: --loss midas reads the cached targets in the {'/'.join(cache_datasets)} "
+            f"--dataset: --loss midas {what} the {'/'.join(cache_datasets)} "
             f"data set only (expected --dataset {cache_datasets[0]}), got --dataset {dataset}"
         )
     if save_flag is not None:

@@ -3,16 +3,18 @@
 from __future__ import annotations
 
 import types
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 
 import torch
 from torch import Tensor, nn
 
 from ..core.checks import check_choice
 from ..estimators import dme
+from ..online import OnlineTarget
 from .capture import capture_volumes
 from .heads import HeadLayout
 from .loss import AdapterLoss
+from .online import online_target
 
 __all__ = ["ESTIMATORS", "TrainingAdapter", "check_network"]
 
@@ -52,6 +54,8 @@ class TrainingAdapter:
         estimator: ``"soft_argmin"`` (upstream) or ``"dme"`` for evaluation.
         preset, scale, residual, from_logits, verify: as in
             :class:`~midas_loss.adapters.loss.AdapterLoss`.
+        online: ``--midas-online``: the target builder of the training step (``loss="midas"``
+            only; see :mod:`~midas_loss.adapters.online`); None reads cached targets.
     """
 
     def __init__(
@@ -69,10 +73,16 @@ class TrainingAdapter:
         residual: bool = True,
         from_logits: bool = False,
         verify: bool = False,
+        online: OnlineTarget | None = None,
     ) -> None:
         check_choice("loss", loss, ("smoothl1", "midas", "laplacian"))
         check_choice("estimator", estimator, ESTIMATORS)
         check_network(model, module, name)
+        if online is not None and loss != "midas":
+            raise ValueError(f"online: only loss='midas' uses an online target, got loss={loss!r}")
+        if online is not None and not isinstance(online, OnlineTarget):
+            raise TypeError(f"online: expected an OnlineTarget, got {type(online).__name__}")
+        self.online = online
         self.layout = layout
         self.loss_name = loss
         self.estimator = estimator
@@ -89,12 +99,42 @@ class TrainingAdapter:
             else None
         )
 
+    def target(self, target: Tensor | Mapping[str, Tensor] | None, disp: Tensor) -> Tensor | None:
+        """The target of a training step: a cached one as it is; with ``--midas-online``, the one
+        the members build now from the dataset's :func:`~midas_loss.adapters.online.online_sample`
+        entries (call it before the student's forward: the members' memory is freed before the
+        student's activations are held).
+
+        Args:
+            target: The batch's ``"midas_target"`` entry (PSMNet: its 4th item), or None.
+            disp: The label of the crops the student sees, on the training device.
+
+        Returns:
+            (B, K, 3, H, W) on ``disp``'s device (online), ``target`` itself otherwise.
+
+        Raises:
+            ValueError: Online entries without ``--midas-online`` or the other way round.
+        """
+        if self.online is None:
+            if isinstance(target, Mapping):
+                raise ValueError(
+                    "target: the dataset gave --midas-online entries, but the adapter was set up "
+                    "without --midas-online"
+                )
+            return target
+        if not isinstance(target, Mapping):
+            raise ValueError(
+                "target: --midas-online expects the dataset's entries (uncropped images and crop "
+                f"windows), got {type(target).__name__}; create the dataset with midas_online=True"
+            )
+        return online_target(self.online, target, disp)
+
     def loss(
         self,
         outputs: Sequence[Tensor],
         disp: Tensor,
         mask: Tensor | None,
-        target: Tensor | None = None,
+        target: Tensor | Mapping[str, Tensor] | None = None,
     ) -> Tensor:
         """The loss of the last forward (then the records are dropped); with several
         ``DataParallel`` replicas, each replica's part on its own device
@@ -106,12 +146,16 @@ class TrainingAdapter:
         Shape:
             - outputs: sequence of (B, H, W)
             - disp, mask: (B, H, W)
-            - target: (B, K, 3, H, W), best left on the CPU (copied to each replica's device)
+            - target: (B, K, 3, H, W), best left on the CPU (copied to each replica's device);
+              with ``--midas-online`` also the dataset's entries (built here when
+              :meth:`target` was not called before the forward)
             - output: scalar
         """
         if self.head is None:
             raise RuntimeError("loss: this adapter was set up with loss='smoothl1'")
         try:
+            if isinstance(target, Mapping):
+                target = self.target(target, disp)
             return self.head(outputs, disp, mask, target)
         finally:
             self.capture.clear()
