@@ -101,6 +101,7 @@ def pytest_sessionstart(session: object) -> None:
 #: collection order (``--no-loadscope-reorder``): starting with these keeps the workers busy
 #: until the end instead of leaving one alone with the wheel build.
 LONG_FILES = (
+    "test_exact_reference.py",
     "test_examples.py",
     "test_clustering.py",
     "test_generate_overlap.py",
@@ -113,6 +114,11 @@ LONG_FILES = (
     "test_cli.py",
     "test_adapters_patching.py",
     "test_target_fused.py",
+    "test_device_ops_target.py",
+    "test_help.py",
+    "test_compile.py",
+    "test_openstereo_fake.py",
+    "test_device_ops_official.py",
     "test_numba_backend.py",
     "test_toy_motorcycle.py",
     "test_losses.py",
