@@ -143,3 +143,19 @@ def env_with_path(extra: str) -> dict[str, str]:
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join([extra, env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
     return env
+
+
+def build_trainer(cfg: Path, root: Path, *, dist: bool = False) -> tuple[Any, Any]:
+    """OpenStereo's trainer for a prepared config ``cfg`` (see ``midas_loss.openstereo.train.
+    prepare``) with every data set read from ``root``, and the loaded config."""
+    import logging
+    import types
+
+    import stereo.modeling
+    from stereo.utils import common_utils
+
+    cfgs = common_utils.to_attr(common_utils.config_loader(str(cfg)))
+    for info in cfgs.DATA_CONFIG.DATA_INFOS:
+        info.DATA_PATH = str(root)
+    args = types.SimpleNamespace(dist_mode=dist, workers=0, run_mode="train")
+    return stereo.modeling.build_trainer(args, cfgs, 0, 0, logging.getLogger("fake_os"), None), cfgs

@@ -11,10 +11,8 @@ check``, the patched ``main.py``'s start-up check and the OpenStereo plug-in's s
 from __future__ import annotations
 
 import argparse
-import logging
 import re
 import shutil
-import types
 from pathlib import Path
 
 import _openstereo as T
@@ -220,14 +218,7 @@ def _openstereo_trainer(data: dict[str, Path], cache: Path) -> object:
     T.use_tree(T.FAKE_TREE)
     cfg = T.write_config(data["tmp"] / "gwc.yaml", "GwcNet", data["root"], max_disp=D, midas={"CACHE_DIR": str(cache)})
     prepare(str(T.FAKE_TREE), str(cfg), force=True, cpu=True, data_paths={"SceneFlowDataset": str(data["root"])})
-    import stereo.modeling
-    from stereo.utils import common_utils
-
-    cfgs = common_utils.to_attr(common_utils.config_loader(str(cfg)))
-    for info in cfgs.DATA_CONFIG.DATA_INFOS:
-        info.DATA_PATH = str(data["root"])
-    args = types.SimpleNamespace(dist_mode=False, workers=0, run_mode="train")
-    return stereo.modeling.build_trainer(args, cfgs, 0, 0, logging.getLogger("algorithm"), None)
+    return T.build_trainer(cfg, data["root"])[0]
 
 
 def test_openstereo_start_up_refuses_old_files(

@@ -5,7 +5,6 @@ the self-test, DDP's use of every parameter, the launcher and the ensemble membe
 from __future__ import annotations
 
 import dataclasses
-import logging
 import os
 import subprocess
 import sys
@@ -52,14 +51,7 @@ def tree() -> Iterator[Path]:
 def _trainer(data: dict[str, Path], name: str, midas: dict[str, Any] | None, *, dist: bool = False, **kw: Any) -> Any:
     cfg = T.write_config(data["tmp"] / f"{name}.yaml", name, data["root"], max_disp=D, midas=midas, **kw)
     prepare(str(T.FAKE_TREE), str(cfg), force=True, cpu=True, data_paths={"SceneFlowDataset": str(data["root"])})
-    import stereo.modeling
-    from stereo.utils import common_utils
-
-    cfgs = common_utils.to_attr(common_utils.config_loader(str(cfg)))
-    for info in cfgs.DATA_CONFIG.DATA_INFOS:
-        info.DATA_PATH = str(data["root"])
-    args = types.SimpleNamespace(dist_mode=dist, workers=0, run_mode="train")
-    return stereo.modeling.build_trainer(args, cfgs, 0, 0, logging.getLogger("fake_os"), None)
+    return T.build_trainer(cfg, data["root"], dist=dist)[0]
 
 
 def _spy(trainer: Any) -> list[tuple[dict, torch.Tensor]]:
@@ -305,14 +297,7 @@ def test_training_step_with_online_targets(tree: Path, data: dict[str, Path], tm
     note = capsys.readouterr().out
     assert "geometric transforms allowed (RandomCrop, RandomFlip)" in note
     assert "members see un-jittered copies (before StereoColorJitter, RandomErase)" in note
-    import stereo.modeling
-    from stereo.utils import common_utils
-
-    cfgs = common_utils.to_attr(common_utils.config_loader(str(cfg)))
-    for info in cfgs.DATA_CONFIG.DATA_INFOS:
-        info.DATA_PATH = str(data["root"])
-    args = types.SimpleNamespace(dist_mode=False, workers=0, run_mode="train")
-    trainer = stereo.modeling.build_trainer(args, cfgs, 0, 0, logging.getLogger("fake_os"), None)
+    trainer, cfgs = T.build_trainer(cfg, data["root"])
     inner = trainer.model
     assert set(inner.state_dict()) == set(type(inner)(cfgs.MODEL).state_dict())  # members not in it
     online = inner.get_loss.online
