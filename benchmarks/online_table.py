@@ -7,7 +7,8 @@ Adam, :class:`~midas_loss.MixtureLaplacianCE`) on batches of B crops h x w. ``ca
 sample's target read from a float16 ``.npz`` file (:func:`midas_loss.load_target` with the
 crop, as the data sets do); ``online M``: the target built by ``OnlineTarget`` from M frozen
 ``TinyStereoNet`` members (width 16) on windows around the crops (margin 16, wider to the left
-by D) of uncropped images. ``ratio``: step time over the cache row of the same size, this run.
+by D) of uncropped images; ``online M, crop``: the members on the crops themselves (no window,
+what ``MIDAS.ONLINE_WINDOWS: false`` does in OpenStereo). ``ratio``: step time over the cache row of the same size, this run.
 ``+RSS``: peak resident memory of the timed steps above the resident size before them.
 
 Table 2, online on crops against offline: M members trained briefly on toy scenes; for toy
@@ -64,18 +65,22 @@ def _cut(x: torch.Tensor, crops: list[tuple[int, int, int, int]]) -> torch.Tenso
 
 
 def _make_step(net: torch.nn.Module, opt: torch.optim.Optimizer, loss_fn: MixtureLaplacianCE,
-               online: OnlineTarget | None, paths: list[str], crops: list[tuple[int, int, int, int]],
+               online: OnlineTarget | None, paths: list[str], crops: list[tuple[int, int, int, int]] | None,
                batch: tuple[torch.Tensor, ...]) -> Callable[[], None]:
-    """One training step: the target read from the cache files (``online`` None) or built."""
+    """One training step: the target read from the cache files (``online`` None) or built, on
+    windows around the crops (``crops``) or on the crops themselves (None)."""
     left, right, cl, cr, cd = batch
     h, w = cd.shape[-2:]
 
     def step() -> None:
         if online is None:
+            assert crops is not None
             k = [load_target(p, crop=c) for p, c in zip(paths, crops, strict=True)]
             kmax = max(t.shape[0] for t in k)
             empty = torch.tensor([0.0, 0.0, 1.0]).view(1, 3, 1, 1)
             params = torch.stack([torch.cat([t.float(), empty.expand(kmax - t.shape[0], 3, h, w)]) for t in k])
+        elif crops is None:
+            params = online(cl, cr, cd)
         else:
             params = online(left, right, cd, crops)
         _, logits = net(cl, cr, return_logits=True)
@@ -92,7 +97,7 @@ def step_table(d: int, sizes: list[tuple[int, int, int]], members: list[int], st
     from _memory import peak_extra_mib
 
     print(f"\nTable 1: training step, TinyStereoNet(D={d}), cache vs online (margin {margin}), {steps} steps per row")
-    print(f"{'B x h x w':<12} {'targets':<10} {'ms/step':>9} {'ratio':>7} {'+RSS MiB':>9}")
+    print(f"{'B x h x w':<12} {'targets':<16} {'ms/step':>9} {'ratio':>7} {'+RSS MiB':>9}")
     for b, h, w in sizes:
         full = (h + 2 * margin, w + d + 2 * margin)
         left, right, disp = _pairs(b, *full, seed=100, high=d - 4)
@@ -107,20 +112,23 @@ def step_table(d: int, sizes: list[tuple[int, int, int]], members: list[int], st
                 save_target(path, builder(left[i : i + 1], right[i : i + 1], disp[i : i + 1])[0], {"num_bins": d})
                 paths.append(path)
             base_ms = None
-            for what in ["cache", *[f"online {m}" for m in members]]:
+            rows = ["cache", f"online {members[0]}, crop", *[f"online {m}" for m in members]]
+            for what in rows:
                 net = TinyStereoNet(d, seed=0).train()
                 opt = torch.optim.Adam(net.parameters(), lr=1e-3)
                 loss_fn = MixtureLaplacianCE(d, from_logits=True)
                 online = None if what == "cache" else OnlineTarget(
-                    ref_members[: int(what.split()[1])], num_bins=d, target=target, margin=margin, pad_to=8)
+                    ref_members[: int(what.split()[1].rstrip(","))], num_bins=d, target=target, margin=margin,
+                    pad_to=8)
 
-                step = _make_step(net, opt, loss_fn, online, paths, crops, (left, right, cl, cr, cd))
+                step = _make_step(net, opt, loss_fn, online, paths, None if what.endswith("crop") else crops,
+                                  (left, right, cl, cr, cd))
                 step()  # warm-up
                 t0 = time.perf_counter()
                 _, extra = peak_extra_mib(lambda step=step: [step() for _ in range(steps)])
                 ms = (time.perf_counter() - t0) / steps * 1e3
                 base_ms = base_ms or ms
-                print(f"{f'{b} x {h} x {w}':<12} {what:<10} {ms:>9.0f} {ms / base_ms:>6.2f}x {extra:>9.0f}", flush=True)
+                print(f"{f'{b} x {h} x {w}':<12} {what:<16} {ms:>9.0f} {ms / base_ms:>6.2f}x {extra:>9.0f}", flush=True)
 
 
 def _train_members(n: int, d: int, steps: int, size: tuple[int, int]) -> list[torch.nn.Module]:
@@ -190,7 +198,7 @@ def main() -> None:
         window_table(2, 8, 1, 1, (16, 40), (8, 16), [0, 4], target=target)
     else:
         if args.only != "windows":
-            step_table(32, [(4, 32, 64), (4, 48, 96)], [2, 4], steps=2, margin=16, target=target)
+            step_table(32, [(4, 32, 64), (4, 48, 96), (2, 96, 192)], [2, 4], steps=10, margin=16, target=target)
         if args.only != "steps":
             window_table(2, 32, 40, 4, (48, 160), (32, 64), [0, 4, 8, 16], target=target)
     print(f"\ntotal {time.perf_counter() - start:.0f} s, load average {os.getloadavg()[0]:.2f} at the end")

@@ -67,9 +67,12 @@ class OnlineTarget(nn.Module):
 
     Shape:
         - left, right: (B, 3, H, W), the images before the student-only photometric
-          augmentation; uncropped when ``crops`` is given
+          augmentation; uncropped when ``crops`` is given. Or B pairs of (3, H_i, W_i) in two
+          sequences, when the uncropped images differ in size (data sets of mixed sizes, or
+          windows a data pipeline cut already)
         - disp: (B, h, w), the label of what the student sees
-        - crops: B x (y0, x0, h, w), or ``None`` (the images are what the student sees)
+        - crops: B x (y0, x0, h, w), each in its own image, or ``None`` (the images are what
+          the student sees)
         - output: (B, K, 3, h, w), ready for :class:`~midas_loss.MixtureLaplacianCE`
 
     Example:
@@ -115,21 +118,22 @@ class OnlineTarget(nn.Module):
 
     def forward(
         self,
-        left: Tensor,
-        right: Tensor,
+        left: Tensor | Sequence[Tensor],
+        right: Tensor | Sequence[Tensor],
         disp: Tensor,
         crops: Sequence[tuple[int, int, int, int]] | None = None,
     ) -> Tensor:
         """Target parameters for the batch; see the class docstring for the shapes."""
         self.members.eval()
-        if left.dim() != 4 or right.shape != left.shape:
-            raise ValueError(
-                f"left, right: expected two (B, 3, H, W) batches of one shape, got {tuple(left.shape)} "
-                f"and {tuple(right.shape)}"
-            )
-        b, _, height, width = left.shape
+        pairs = _image_pairs(left, right)
+        b = len(pairs)
         if crops is None:
-            crops = [(0, 0, height, width)] * b
+            sizes = {tuple(lf.shape[1:]) for lf, _ in pairs}
+            if len(sizes) != 1:
+                raise ValueError(
+                    f"crops: expected crops when the images differ in size, got None for sizes {sorted(sizes)}"
+                )
+            crops = [(0, 0, int(lf.shape[1]), int(lf.shape[2])) for lf, _ in pairs]
         if len(crops) != b:
             raise ValueError(f"crops: expected {b} crops (one per sample), got {len(crops)}")
         sizes = {(int(c[2]), int(c[3])) for c in crops}
@@ -140,14 +144,14 @@ class OnlineTarget(nn.Module):
             raise ValueError(f"disp: expected shape {(b, h, w)} (B and the crop size), got {tuple(disp.shape)}")
         vols: list[list[Tensor]] = []
         cast = autocast_dtype(self.precision)
-        for i, crop in enumerate(crops):
+        for i, ((lf, rt), crop) in enumerate(zip(pairs, crops, strict=True)):
             y0, x0 = int(crop[0]), int(crop[1])
+            height, width = int(lf.shape[1]), int(lf.shape[2])
             if y0 < 0 or x0 < 0 or y0 + h > height or x0 + w > width:
                 raise ValueError(f"crops[{i}]: expected a crop inside the {height}x{width} image, got {tuple(crop)}")
             top, lft, bot, rgt = crop_window((y0, x0, h, w), (height, width), self.num_bins, self.margin)
             v, d = run_members(
-                list(self.members), left[i, :, top:bot, lft:rgt], right[i, :, top:bot, lft:rgt],
-                left.device, self.pad_to, cast,
+                list(self.members), lf[:, top:bot, lft:rgt], rt[:, top:bot, lft:rgt], lf.device, self.pad_to, cast,
             )
             if d != self.num_bins:
                 raise ValueError(f"members: expected D = {self.num_bins} bins (the student's), got {d}")
@@ -156,3 +160,30 @@ class OnlineTarget(nn.Module):
         with torch.inference_mode():
             params = self.target(batch, disp.to(batch[0].device, torch.float32))
         return params.clone()  # a normal tensor, usable in autograd as a constant
+
+
+def _image_pairs(left: Tensor | Sequence[Tensor], right: Tensor | Sequence[Tensor]) -> list[tuple[Tensor, Tensor]]:
+    """The batch's (3, H_i, W_i) image pairs, from two (B, 3, H, W) batches or two sequences.
+
+    Raises:
+        ValueError: Batches of different shapes, sequences of different lengths, or a pair
+            whose images are not two (3, H, W) images of one shape.
+    """
+    if isinstance(left, Tensor) or isinstance(right, Tensor):
+        if not (isinstance(left, Tensor) and isinstance(right, Tensor)) or left.dim() != 4 or right.shape != left.shape:
+            raise ValueError(
+                f"left, right: expected two (B, 3, H, W) batches of one shape, got {_shape(left)} and {_shape(right)}"
+            )
+        return list(zip(left.unbind(0), right.unbind(0), strict=True))
+    if len(left) != len(right) or not len(left):
+        raise ValueError(f"left, right: expected two sequences of B >= 1 images, got {len(left)} and {len(right)}")
+    for i, (lf, rt) in enumerate(zip(left, right, strict=True)):
+        if not isinstance(lf, Tensor) or not isinstance(rt, Tensor) or lf.dim() != 3 or rt.shape != lf.shape:
+            raise ValueError(
+                f"left[{i}], right[{i}]: expected two (3, H, W) images of one shape, got {_shape(lf)} and {_shape(rt)}"
+            )
+    return list(zip(left, right, strict=True))
+
+
+def _shape(x: object) -> object:
+    return tuple(x.shape) if isinstance(x, Tensor) else type(x).__name__

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import os
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -159,3 +160,136 @@ def build_trainer(cfg: Path, root: Path, *, dist: bool = False) -> tuple[Any, An
         info.DATA_PATH = str(root)
     args = types.SimpleNamespace(dist_mode=dist, workers=0, run_mode="train")
     return stereo.modeling.build_trainer(args, cfgs, 0, 0, logging.getLogger("fake_os"), None), cfgs
+
+
+# --- the fake tree's fixtures and tools (test_openstereo_fake*.py) ------------------------------
+
+
+def fake_data(tmp: Path, num_bins: int) -> dict[str, Path]:
+    """The synthetic data set under ``tmp`` and its target cache."""
+    root = tmp / "SceneFlow"
+    lines = write_sceneflow(root)
+    write_cache(tmp / "cache", root, lines, num_bins)
+    return {"tmp": tmp, "root": root, "cache": tmp / "cache"}
+
+
+def fake_tree() -> Iterator[Path]:
+    """The fake tree imported for one test (a fixture's body)."""
+    use_tree(FAKE_TREE)
+    yield FAKE_TREE
+    leave_tree(FAKE_TREE)
+
+
+def fake_trainer(data: dict[str, Path], name: str, midas: dict[str, Any] | None, *, max_disp: int,
+                 dist: bool = False, **kw: Any) -> Any:
+    """The fake tree's trainer of model ``name`` for a config written with ``midas``."""
+    from midas_loss.openstereo.train import prepare
+
+    cfg = write_config(data["tmp"] / f"{name}.yaml", name, data["root"], max_disp=max_disp, midas=midas, **kw)
+    prepare(str(FAKE_TREE), str(cfg), force=True, cpu=True, data_paths={"SceneFlowDataset": str(data["root"])})
+    return build_trainer(cfg, data["root"], dist=dist)[0]
+
+
+def spy_losses(trainer: Any) -> list[tuple[dict[str, Any], Any]]:
+    """Record (batch, loss) of every get_loss call of ``trainer``'s model."""
+    import torch
+
+    inner = trainer.model.module if hasattr(trainer.model, "module") else trainer.model
+    real, seen = inner.get_loss, []
+
+    def spy(preds: dict[str, Any], batch: dict[str, Any]) -> Any:
+        loss, info = real(preds, batch)
+        seen.append(({k: v.clone() if torch.is_tensor(v) else v for k, v in batch.items()}, loss.detach()))
+        return loss, info
+
+    inner.get_loss = spy
+    return seen
+
+
+def fake_ensemble(data: dict[str, Path], tmp: Path, num_bins: int) -> str:
+    """An ensemble spec of two fake GwcNet members loaded from checkpoints (weights_only)."""
+    import torch
+
+    from midas_loss.openstereo import stub_optional_models
+
+    cfg = write_config(tmp / "member.yaml", "GwcNet", data["root"], max_disp=num_bins)
+    stub_optional_models()
+    import stereo.modeling.models.gwcnet.gwcnet as gw
+    from stereo.utils import common_utils
+
+    paths = []
+    for seed in (0, 1):
+        torch.manual_seed(seed)
+        net = gw.GwcNet(common_utils.to_attr(common_utils.config_loader(str(cfg))).MODEL)
+        torch.save({"model_state": net.state_dict()}, tmp / f"m{seed}.pth")
+        paths.append(str(tmp / f"m{seed}.pth"))
+    spec = tmp / "online_ensemble.py"
+    spec.write_text(
+        "from midas_loss.openstereo import member\n"
+        f"def members():\n    return [member({str(cfg)!r}, p, repo={str(FAKE_TREE)!r}, force=True) for p in {paths!r}]\n"
+    )
+    return f"{spec}:members"
+
+
+# --- the members' window around the crop (test_openstereo_windows.py, the opt-in tests) ---------
+
+
+def coded_sample(size: tuple[int, int]) -> dict[str, Any]:
+    """A sample whose every pixel says where it is: left y * W + x + 1, right the same + 0.5
+    (3 channels, float32); the disparity a copy of the left's first channel."""
+    h, w = size
+    code = (np.arange(h)[:, None] * w + np.arange(w)[None, :]).astype(np.float32)
+    left, right = np.repeat(code[..., None] + 1.0, 3, -1), np.repeat(code[..., None] + 0.5, 3, -1)
+    return {"left": left, "right": right, "disp": left[..., 0].copy()}
+
+
+def check_window_cut(inner: Any, size: tuple[int, int], crop: tuple[int, int], num_bins: int, margin: int, *,
+                     jitter: tuple[float, float] | None, seeds: int = 40) -> None:
+    """``CleanTwin(inner, (num_bins, margin))`` on coded samples, for ``seeds`` seeds: the
+    student's sample and the random stream are ``inner``'s alone; the members' window is
+    ``OnlineTarget``'s rule around the crop (the right image's rows shifted as the crop shifted
+    them), zero-padded; the student's crop is the window's, scaled by one factor in ``jitter``
+    (None: equal). Both a row shift and a clipped window must occur."""
+    import random
+
+    from midas_loss.online import crop_window
+    from midas_loss.openstereo.online import (
+        CLEAN_LEFT,
+        CLEAN_RIGHT,
+        WINDOW_KEY,
+        CleanTwin,
+    )
+
+    height, width = size
+    h, w = crop
+    twin = CleanTwin(inner, (num_bins, margin))
+    full = coded_sample(size)
+    shifts, clipped = set(), 0
+    for seed in range(seeds):
+        random.seed(seed)
+        np.random.seed(seed)  # noqa: NPY002
+        plain = inner(coded_sample(size))
+        state = (random.getstate(), np.random.get_state()[1].copy())  # noqa: NPY002
+        random.seed(seed)
+        np.random.seed(seed)  # noqa: NPY002
+        out = twin(coded_sample(size))
+        for k in ("left", "right", "disp"):
+            assert np.array_equal(np.asarray(out[k]), np.asarray(plain[k])), (seed, k)
+        assert random.getstate() == state[0] and np.array_equal(np.random.get_state()[1], state[1])  # noqa: NPY002
+        y1, x1 = divmod(int(out["disp"][0, 0]) - 1, width)
+        vh, vw, cy, cx = (int(v) for v in out[WINDOW_KEY])
+        cl, cr = np.asarray(out[CLEAN_LEFT]).transpose(1, 2, 0), np.asarray(out[CLEAN_RIGHT]).transpose(1, 2, 0)
+        assert cl.shape == (h + 2 * margin, w + num_bins + 2 * margin, 3) and cr.shape == cl.shape
+        dy = int(cr[cy, cx, 0] - 0.5) // width - y1
+        top, lft, bot, rgt = crop_window((y1, x1, h, w), size, num_bins, margin)
+        top, bot = max(top, -dy), min(bot, height - dy)
+        assert (vh, vw, cy, cx) == (bot - top, rgt - lft, y1 - top, x1 - lft), seed
+        assert np.array_equal(cl[:vh, :vw], full["left"][top:bot, lft:rgt])
+        assert np.array_equal(cr[:vh, :vw], full["right"][top + dy : bot + dy, lft:rgt])
+        assert not cl[vh:].any() and not cl[:, vw:].any() and not cr[vh:].any()
+        ratio = np.asarray(out["left"]).transpose(1, 2, 0) / cl[cy : cy + h, cx : cx + w]
+        assert np.allclose(ratio, ratio.flat[0])
+        assert jitter[0] <= ratio.flat[0] <= jitter[1] if jitter else ratio.flat[0] == 1
+        shifts.add(dy)
+        clipped += (vh, vw) != (h + 2 * margin, w + num_bins + 2 * margin)
+    assert len(shifts) > 1 and clipped, (shifts, clipped)

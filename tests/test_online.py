@@ -118,3 +118,35 @@ def test_refusals() -> None:
     with pytest.raises(ValueError, match=r"disp: expected shape \(1, 8, 8\)"):
         online(left, right, disp, [(0, 0, 8, 8)])
     assert np.isfinite(online(left, right, disp[:, :8, :8], [(4, 4, 8, 8)]).numpy()).all()
+
+
+def test_images_of_different_sizes_as_sequences() -> None:
+    """Two sequences of per-sample images (mixed sizes, or windows cut already) give what each
+    image gives on its own, and a batch gives what its samples give as a sequence."""
+    left, right, disp = scene(h=28, w=64)
+    small = (left[..., 2:22, 5:55], right[..., 2:22, 5:55])
+    ens = members(2)
+    online = OnlineTarget(ens, num_bins=D, pad_to=4, margin=3, target=MidasTarget(backend="torch"))
+    crops = [(6, 30, 12, 20), (3, 20, 12, 20)]
+    cd = torch.stack([disp[0, 6:18, 30:50], disp[0, 5:17, 25:45]])
+    got = online([left[0], small[0][0]], [right[0], small[1][0]], cd, crops)
+    one = online(left, right, cd[:1], crops[:1])
+    two = online(*small, cd[1:], crops[1:])
+    assert _same_target(got[0], one[0]) and _same_target(got[1], two[0])
+    batch = torch.cat([left, left.flip(-1)]), torch.cat([right, right.flip(-1)])
+    assert torch.equal(online(*batch, cd, crops), online(list(batch[0]), list(batch[1]), cd, crops))
+
+
+def test_sequence_refusals() -> None:
+    left, right, disp = scene()
+    online = OnlineTarget(members(1), num_bins=D, pad_to=1)
+    with pytest.raises(ValueError, match=r"left\[1\], right\[1\]: expected two \(3, H, W\) images of one shape, "
+                                         r"got \(3, 24, 48\) and \(3, 24, 40\)"):
+        online([left[0], left[0]], [right[0], right[0, :, :, :40]], disp.expand(2, -1, -1))
+    with pytest.raises(ValueError, match=r"left, right: expected two sequences of B >= 1 images, got 2 and 1"):
+        online([left[0], left[0]], [right[0]], disp.expand(2, -1, -1))
+    with pytest.raises(ValueError, match=r"left, right: expected two \(B, 3, H, W\) batches of one shape, "
+                                         r"got \(1, 3, 24, 48\) and list"):
+        online(left, [right[0]], disp)
+    with pytest.raises(ValueError, match=r"crops: expected crops when the images differ in size, got None"):
+        online([left[0], left[0, :, :20]], [right[0], right[0, :, :20]], disp.expand(2, -1, -1))

@@ -23,8 +23,9 @@ def test_online_table_quick(monkeypatch: pytest.MonkeyPatch, capsys: pytest.Capt
         torch.set_num_threads(threads)
     out = capsys.readouterr().out.splitlines()
     assert out[0].startswith("machine: ")
-    rows = [line.split() for line in out if line.startswith("1 x 8 x 16")]
-    assert [r[5] for r in rows] == ["cache", "online"] and rows[0][-2] == "1.00x"
+    rows = [line[12:29].strip() for line in out if line.startswith("1 x 8 x 16")]
+    assert rows == ["cache", "online 2, crop", "online 2"]
+    assert next(line for line in out if line.startswith("1 x 8 x 16")).split()[-2] == "1.00x"
     window = {line[:26].strip(): line[26:].split() for line in out if line.startswith(("window", "the crop"))}
     assert list(window) == ["window, margin 0", "window, margin 4", "the crop alone"]
     assert all(0.0 <= float(v[0]) <= 1.0 for v in window.values())

@@ -26,7 +26,8 @@ from midas_loss.openstereo import (
     model_spec,
     stub_optional_models,
 )
-from midas_loss.openstereo.data import GRID_KEY, crop_window, pad_collate
+from midas_loss.openstereo.data import pad_collate
+from midas_loss.openstereo.grid import GRID_KEY, grid_window
 from midas_loss.openstereo.upstream import OPTIONAL_TRAINERS
 
 
@@ -132,11 +133,11 @@ def test_transforms_that_move_pixels_without_the_target_are_refused() -> None:
 def test_crop_window_reads_the_grid_and_catches_moves() -> None:
     rows, cols = np.meshgrid(np.arange(10), np.arange(20), indexing="ij")
     grid = np.stack((rows, cols), -1)[3:7, 5:13]
-    assert crop_window(torch.from_numpy(grid).float(), (4, 8)) == (3, 5, 4, 8)
+    assert grid_window(torch.from_numpy(grid).float(), (4, 8)) == (3, 5, 4, 8)
     with pytest.raises(RuntimeError, match=r"flipped, scaled or padded"):
-        crop_window(grid[:, ::-1], (4, 8))
+        grid_window(grid[:, ::-1], (4, 8))
     with pytest.raises(RuntimeError, match=rf"{GRID_KEY}: expected the disparity's window \(5, 8, 2\)"):
-        crop_window(grid, (5, 8))
+        grid_window(grid, (5, 8))
 
 
 def test_collate_pads_targets_to_one_k() -> None:

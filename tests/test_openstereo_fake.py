@@ -27,45 +27,25 @@ from midas_loss.openstereo import (
     SelfTestError,
     self_test,
 )
-from midas_loss.openstereo.train import prepare
 
 D = 8
 
 
 @pytest.fixture(scope="module")
 def data(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
-    tmp = tmp_path_factory.mktemp("fake_os")
-    root = tmp / "SceneFlow"
-    lines = T.write_sceneflow(root)
-    T.write_cache(tmp / "cache", root, lines, D)
-    return {"tmp": tmp, "root": root, "cache": tmp / "cache"}
+    return T.fake_data(tmp_path_factory.mktemp("fake_os"), D)
 
 
 @pytest.fixture()
 def tree() -> Iterator[Path]:
-    T.use_tree(T.FAKE_TREE)
-    yield T.FAKE_TREE
-    T.leave_tree(T.FAKE_TREE)
+    yield from T.fake_tree()
 
 
-def _trainer(data: dict[str, Path], name: str, midas: dict[str, Any] | None, *, dist: bool = False, **kw: Any) -> Any:
-    cfg = T.write_config(data["tmp"] / f"{name}.yaml", name, data["root"], max_disp=D, midas=midas, **kw)
-    prepare(str(T.FAKE_TREE), str(cfg), force=True, cpu=True, data_paths={"SceneFlowDataset": str(data["root"])})
-    return T.build_trainer(cfg, data["root"], dist=dist)[0]
+def _trainer(data: dict[str, Path], name: str, midas: dict[str, Any] | None, **kw: Any) -> Any:
+    return T.fake_trainer(data, name, midas, max_disp=D, **kw)
 
 
-def _spy(trainer: Any) -> list[tuple[dict, torch.Tensor]]:
-    """Record (batch, loss) of every get_loss call."""
-    inner = trainer.model.module if hasattr(trainer.model, "module") else trainer.model
-    real, seen = inner.get_loss, []
-
-    def spy(preds: dict, data: dict) -> Any:
-        loss, info = real(preds, data)
-        seen.append(({k: v.clone() if torch.is_tensor(v) else v for k, v in data.items()}, loss.detach()))
-        return loss, info
-
-    inner.get_loss = spy
-    return seen
+_spy = T.spy_losses
 
 
 def _midas(data: dict[str, Path], **kw: Any) -> dict[str, Any]:
@@ -155,7 +135,7 @@ def test_ddp_sees_every_parameter_used(tree: Path, data: dict[str, Path], tmp_pa
     DDP does not see)."""
     import torch.distributed as dist
 
-    midas = _midas(data) if targets == "cache" else {"ONLINE_ENSEMBLE": _ensemble(data, tmp_path)}
+    midas = _midas(data) if targets == "cache" else {"ONLINE_ENSEMBLE": T.fake_ensemble(data, tmp_path, D)}
     dist.init_process_group("gloo", init_method=f"file://{tmp_path / 'pg'}", rank=0, world_size=1)
     try:
         trainer = _trainer(data, "IGEV", midas, dist=True, model={"FIND_UNUSED_PARAMETERS": False})
@@ -245,99 +225,3 @@ def test_two_process_ddp_step_with_the_launcher(data: dict[str, Path], tmp_path:
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     assert "Loss:" in proc.stdout and (tmp_path / "out" / "GwcNet" / "default" / "ckpt" / "checkpoint_epoch_0.pth").is_file()
     print(f"2-process DDP step: {time.monotonic() - start:.1f} s")
-
-
-# --- online targets (MIDAS: ONLINE_ENSEMBLE) ---------------------------------------------------
-
-JITTER = [{"NAME": "StereoColorJitter", "BRIGHTNESS": [0.5, 0.8]}, {"NAME": "RandomErase", "PROB": 1.0},
-          {"NAME": "RandomFlip", "PROB": 1.0}]
-
-
-def _ensemble(data: dict[str, Path], tmp: Path, num_bins: int = D) -> str:
-    """An ensemble spec of two fake GwcNet members loaded from checkpoints (weights_only)."""
-    from midas_loss.openstereo import stub_optional_models
-
-    cfg = T.write_config(tmp / "member.yaml", "GwcNet", data["root"], max_disp=num_bins)
-    stub_optional_models()
-    import stereo.modeling.models.gwcnet.gwcnet as gw
-    from stereo.utils import common_utils
-
-    paths = []
-    for seed in (0, 1):
-        torch.manual_seed(seed)
-        net = gw.GwcNet(common_utils.to_attr(common_utils.config_loader(str(cfg))).MODEL)
-        torch.save({"model_state": net.state_dict()}, tmp / f"m{seed}.pth")
-        paths.append(str(tmp / f"m{seed}.pth"))
-    spec = tmp / "online_ensemble.py"
-    spec.write_text(
-        "from midas_loss.openstereo import member\n"
-        f"def members():\n    return [member({str(cfg)!r}, p, repo={str(T.FAKE_TREE)!r}, force=True) for p in {paths!r}]\n"
-    )
-    return f"{spec}:members"
-
-
-def _jitter_first(cfg: Path) -> None:
-    """Upstream's order: photometric and geometric transforms on the full image, then the crop."""
-    import yaml
-
-    c = yaml.safe_load(cfg.read_text())
-    c["DATA_CONFIG"]["DATA_TRANSFORM"]["TRAINING"][:0] = JITTER
-    cfg.write_text(yaml.safe_dump(c))
-
-
-def test_training_step_with_online_targets(tree: Path, data: dict[str, Path], tmp_path: Path,
-                                           capsys: pytest.CaptureFixture[str]) -> None:
-    from midas_loss import OnlineTarget
-    from midas_loss.openstereo.online import CLEAN_LEFT, CLEAN_RIGHT
-
-    spec = _ensemble(data, tmp_path)
-    cfg = T.write_config(tmp_path / "online.yaml", "PSMNet", data["root"], max_disp=D, midas={"ONLINE_ENSEMBLE": spec})
-    _jitter_first(cfg)
-    prepare(str(T.FAKE_TREE), str(cfg), force=True, cpu=True, data_paths={"SceneFlowDataset": str(data["root"])})
-    note = capsys.readouterr().out
-    assert "geometric transforms allowed (RandomCrop, RandomFlip)" in note
-    assert "members see un-jittered copies (before StereoColorJitter, RandomErase)" in note
-    trainer, cfgs = T.build_trainer(cfg, data["root"])
-    inner = trainer.model
-    assert set(inner.state_dict()) == set(type(inner)(cfgs.MODEL).state_dict())  # members not in it
-    online = inner.get_loss.online
-    seen = _spy(trainer)
-    before = [p.detach().clone() for p in trainer.model.parameters()]
-    trainer.train(0)
-    (batch, loss), = seen
-    assert TARGET_KEY not in batch and torch.isfinite(loss) and float(loss) > 0
-    assert any(not torch.equal(a, p) for a, p in zip(before, trainer.model.parameters(), strict=True))
-    # the members saw the un-jittered copy: flipped and cropped like the jittered left, one
-    # brightness factor per sample apart (ImageNet-normalised in this config)
-    mean, std = torch.tensor(T.IMAGENET["MEAN"]).view(3, 1, 1), torch.tensor(T.IMAGENET["STD"]).view(3, 1, 1)
-    for i in range(2):
-        raw_j, raw_c = batch["left"][i] * std + mean, batch[CLEAN_LEFT][i] * std + mean
-        ratio = raw_j[raw_c > 0.05] / raw_c[raw_c > 0.05]
-        assert 0.5 <= float(ratio.mean()) <= 0.8 and float(ratio.std()) < 1e-4
-    assert not torch.equal(batch["right"], batch[CLEAN_RIGHT])  # erased and jittered
-    # the target is OnlineTarget's on the clean pair (identity input map here), members frozen
-    want = OnlineTarget(list(online.online.members), num_bins=D, target=online.online.target)(
-        batch[CLEAN_LEFT], batch[CLEAN_RIGHT], batch["disp"])
-    got = online(batch)
-    assert got.shape[:3] == (2, want.shape[1] or 1, 3) and got.shape[3:] == (16, 32)
-    torch.testing.assert_close(got[:, : want.shape[1]], want, atol=1e-4, rtol=0)
-    assert all(p.grad is None and not p.requires_grad for m in online.online.members for p in m.parameters())
-
-
-def test_online_refusals(tree: Path, data: dict[str, Path], tmp_path: Path) -> None:
-    wrong = tmp_path / "wrong_d.py"
-    wrong.write_text(
-        "import torch\nfrom torch import nn\n"
-        "class M(nn.Module):\n    def forward(self, left, right):\n"
-        "        return torch.softmax(torch.zeros(left.shape[0], 4, *left.shape[2:]), 1)\n"
-        "def members():\n    return [M()]\n"
-    )
-    with pytest.raises(ValueError, match=r"MIDAS.ONLINE_ENSEMBLE: expected members with D = MODEL.MAX_DISP = 8 "
-                                         r"bins, .*wrong_d.py:members gives 4"):
-        _trainer(data, "GwcNet", {"ONLINE_ENSEMBLE": f"{wrong}:members"})
-    T.use_tree(T.FAKE_TREE)
-    with pytest.raises(ValueError, match=r"with MIDAS.ONLINE_ENSEMBLE, got unknown \['Mystery'\]"):
-        _trainer(data, "GwcNet", {"ONLINE_ENSEMBLE": f"{wrong}:members"}, extra_train=[{"NAME": "Mystery"}])
-    T.use_tree(T.FAKE_TREE)
-    with pytest.raises(ValueError, match=r"MIDAS: expected one of CACHE_DIR .* and ONLINE_ENSEMBLE .*got both"):
-        _trainer(data, "GwcNet", {"ONLINE_ENSEMBLE": f"{wrong}:members", "CACHE_DIR": str(data["cache"])})

@@ -204,14 +204,15 @@ def test_two_process_gloo_ddp_step(checkout: Path, tmp_path: Path) -> None:
     assert "Loss:" in logs and "metrics" in logs, logs[-3000:]
 
 
-def test_one_step_with_online_targets(tree: Path, tmp_path: Path) -> None:
+@pytest.mark.parametrize("windows", [True, False])
+def test_one_step_with_online_targets(tree: Path, tmp_path: Path, windows: bool) -> None:
     """GwcNet trained against targets built in the step by two GwcNet members (random weights,
     loaded from checkpoints with weights_only=True), with upstream's StereoColorJitter,
-    RandomErase and RandomScale before the crop: refused with a cache, allowed online; the
-    members see the un-jittered copy."""
+    RandomErase and RandomScale before the crop and Y_JITTER in it: refused with a cache, allowed
+    online; the members see the un-jittered copy, on a window around the crop or on the crop."""
     from midas_loss.openstereo import member
     from midas_loss.openstereo.models import MODELS
-    from midas_loss.openstereo.online import CLEAN_LEFT, CLEAN_RIGHT
+    from midas_loss.openstereo.online import CLEAN_LEFT, CLEAN_RIGHT, WINDOW_KEY
 
     root, _ = _data(tmp_path, "GwcNet")
     src, _, _, max_disp, _ = CASES["GwcNet"]
@@ -233,7 +234,7 @@ def test_one_step_with_online_targets(tree: Path, tmp_path: Path) -> None:
     ens = tmp_path / "ensemble.py"
     ens.write_text("from midas_loss.openstereo import member\n"
                    f"def members():\n    return [member({str(m_cfg)!r}, p, repo={str(tree)!r}) for p in {paths!r}]\n")
-    cfg = _config(tree, tmp_path, "GwcNet", root, {"ONLINE_ENSEMBLE": f"{ens}:members"})
+    cfg = _config(tree, tmp_path, "GwcNet", root, {"ONLINE_ENSEMBLE": f"{ens}:members", "ONLINE_WINDOWS": windows})
     data = yaml.safe_load(cfg.read_text())
     data["DATA_CONFIG"]["DATA_TRANSFORM"]["TRAINING"][:0] = [
         {"NAME": "StereoColorJitter", "BRIGHTNESS": [0.6, 1.4], "CONTRAST": [0.6, 1.4], "SATURATION": [0, 1.4],
@@ -242,12 +243,38 @@ def test_one_step_with_online_targets(tree: Path, tmp_path: Path) -> None:
         {"NAME": "RandomScale", "SIZE": list(CASES["GwcNet"][2]), "MIN_SCALE": 0.0, "MAX_SCALE": 0.3,
          "SCALE_PROB": 1.0, "STRETCH_PROB": 0.0},
     ]
+    for t in data["DATA_CONFIG"]["DATA_TRANSFORM"]["TRAINING"]:
+        if t["NAME"] == "RandomCrop":
+            t["Y_JITTER"] = True  # the right image's row shift, which the window follows
     cfg.write_text(yaml.safe_dump(data))
     trainer = _trainer(tree, cfg, root)
     online = trainer.model.get_loss.online  # _step replaces get_loss by a spy
     batch, loss = _step(trainer)
     assert TARGET_KEY not in batch and torch.isfinite(loss) and float(loss) > 0
-    assert batch[CLEAN_LEFT].shape == batch["left"].shape and batch[CLEAN_RIGHT].shape == batch["right"].shape
+    if windows:  # the members' window: D more on the left and 16 px all round, zero-padded
+        b, c, h, w = batch["left"].shape
+        assert batch[CLEAN_LEFT].shape == batch[CLEAN_RIGHT].shape == (b, c, h + 2 * 16, w + max_disp + 2 * 16)
+        assert batch[WINDOW_KEY].shape == (b, 4)
+    else:
+        assert WINDOW_KEY not in batch
+        assert batch[CLEAN_LEFT].shape == batch["left"].shape and batch[CLEAN_RIGHT].shape == batch["right"].shape
     target = online(batch)
     assert target.shape[0] == 2 and target.shape[2:] == (3, *batch["disp"].shape[-2:])
     assert all(torch.isfinite(p.grad).all() for p in trainer.model.parameters() if p.grad is not None)
+
+
+def test_windows_follow_upstreams_crop(tree: Path) -> None:
+    """The members' window is located by replaying upstream's own RandomCrop (with Y_JITTER)
+    and RightBottomCrop on a coordinate grid: OnlineTarget's rule around the crop, the right
+    image's row shift followed, the student's sample and random stream unchanged."""
+    from easydict import EasyDict
+    from stereo.datasets.dataset_utils import stereo_trans as st
+
+    crop = EasyDict({"SIZE": [8, 12], "Y_JITTER": True})
+    inner = st.Compose([st.RandomCrop(crop), st.TransposeImage(EasyDict())])
+    T.check_window_cut(inner, (20, 40), (8, 12), 6, 3, jitter=None)
+    from midas_loss.openstereo.online import WINDOW_KEY, CleanTwin
+
+    out = CleanTwin(st.Compose([st.RightBottomCrop(EasyDict({"SIZE": [8, 12]})), st.TransposeImage(EasyDict())]),
+                    (6, 3))(T.coded_sample((20, 40)))
+    assert out[WINDOW_KEY].tolist() == [11, 21, 3, 9]  # rows 9..20, columns 19..40 of the image

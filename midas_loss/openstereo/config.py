@@ -16,6 +16,8 @@ or, instead of ``CACHE_DIR``, targets built in the training step (docs/online.md
         ONLINE_ENSEMBLE: ensemble.py:members     # an ensemble spec, as generate --ensemble
         ONLINE_PRECISION: fp32                   # fp32 | bf16 | fp16: the members' autocast
         ONLINE_NORMALIZE: imagenet               # imagenet | unit: the members' input
+        ONLINE_WINDOWS: true                     # members on a window around the crop
+        ONLINE_MARGIN: 16                        # the window's margin, pixels
 
 Without the section, training is upstream's.
 """
@@ -39,7 +41,8 @@ ESTIMATORS: tuple[str, ...] = ("dme", "soft_argmin")
 #: The ``ONLINE_NORMALIZE`` choices (what ``midas-loss generate --normalize`` feeds members).
 NORMALIZATIONS: tuple[str, ...] = ("imagenet", "unit")
 _KEYS = (
-    "CACHE_DIR", "ONLINE_ENSEMBLE", "ONLINE_PRECISION", "ONLINE_NORMALIZE", "PRESET", "HEAD_WEIGHTS",
+    "CACHE_DIR", "ONLINE_ENSEMBLE", "ONLINE_PRECISION", "ONLINE_NORMALIZE", "ONLINE_WINDOWS", "ONLINE_MARGIN",
+    "PRESET", "HEAD_WEIGHTS",
     "ESTIMATOR", "NUM_SLOTS", "SELF_TEST_SIZE",
 )
 
@@ -57,6 +60,10 @@ class MidasConfig:
         online_precision: The members' autocast with online targets (``fp32``: none).
         online_normalize: The members' input with online targets: ``imagenet`` (the default of
             ``midas-loss generate``) or ``unit`` (RGB in [0, 1]).
+        online_windows: With online targets, run the members on a window around the crop
+            (wider to the left by D, ``online_margin`` on every side, clipped to the image;
+            :class:`midas_loss.OnlineTarget`'s rule) rather than on the crop itself.
+        online_margin: The window's margin in pixels.
         preset: Valid-pixel rule of the loss, ``"paper"`` or ``"official"``.
         head_weights: Weight of each captured head (None: the upstream deep-supervision weights).
         estimator: Disparity at evaluation: ``"dme"`` (from the final volume) or
@@ -75,6 +82,8 @@ class MidasConfig:
     online_ensemble: str | None = None
     online_precision: str = "fp32"
     online_normalize: str = "imagenet"
+    online_windows: bool = True
+    online_margin: int = 16
 
     @property
     def online(self) -> bool:
@@ -125,11 +134,15 @@ def midas_config(section: Mapping[str, Any] | None) -> MidasConfig | None:
         raise ValueError(
             f"MIDAS.CACHE_DIR: expected the target cache folder (or MIDAS.ONLINE_ENSEMBLE), got {cache!r}"
         )
-    for key in ("ONLINE_PRECISION", "ONLINE_NORMALIZE"):
+    for key in ("ONLINE_PRECISION", "ONLINE_NORMALIZE", "ONLINE_WINDOWS", "ONLINE_MARGIN"):
         if online is None and key in values:
             raise ValueError(f"MIDAS.{key}: expected only with MIDAS.ONLINE_ENSEMBLE, got it with CACHE_DIR")
     precision = str(check_choice("MIDAS.ONLINE_PRECISION", values.get("ONLINE_PRECISION", "fp32"), PRECISIONS))
     normalize = str(check_choice("MIDAS.ONLINE_NORMALIZE", values.get("ONLINE_NORMALIZE", "imagenet"), NORMALIZATIONS))
+    windows = values.get("ONLINE_WINDOWS", True)
+    if not isinstance(windows, bool):
+        raise TypeError(f"MIDAS.ONLINE_WINDOWS: expected true or false, got {windows!r}")
+    margin = int(check_number("MIDAS.ONLINE_MARGIN", values.get("ONLINE_MARGIN", 16), minimum=0, integer=True))
     preset = str(check_choice("MIDAS.PRESET", values.get("PRESET", "paper"), PRESETS))
     estimator = str(check_choice("MIDAS.ESTIMATOR", values.get("ESTIMATOR", "soft_argmin"), ESTIMATORS))
     weights = values.get("HEAD_WEIGHTS")
@@ -155,6 +168,8 @@ def midas_config(section: Mapping[str, Any] | None) -> MidasConfig | None:
         online_ensemble=online,
         online_precision=precision,
         online_normalize=normalize,
+        online_windows=windows,
+        online_margin=margin,
     )
 
 

@@ -21,31 +21,25 @@ from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import numpy as np
-import torch
-from torch import Tensor
 
 from ..adapters.keys import find_target
 from ..core.slots import pad_slots
 from ..io import CacheFileError, load_target, read_metadata, read_target_shape
 from ..io.algorithm import algorithm_problem
 from .config import MidasConfig
+from .grid import GRID_KEY, coordinate_grid, grid_window
 from .loss import TARGET_KEY
 from .online import CleanTwin, check_online_transforms
 
 __all__ = [
     "ALIGNED_TRANSFORMS",
-    "GRID_KEY",
     "REFUSED_TRANSFORMS",
     "cache_file_for",
     "check_cache",
     "check_transforms",
-    "crop_window",
     "pad_collate",
     "target_dataset",
 ]
-
-#: Key of the coordinate grid while the transforms run (removed before the sample is returned).
-GRID_KEY = "midas_grid"
 
 #: Transforms of the pinned commit that keep every (H, W, ...) array aligned: crops of all keys,
 #: and changes of pixel values (colour, normalisation, erasing) or of layout of the images only.
@@ -132,41 +126,6 @@ def check_cache(path: str, num_bins: int) -> None:
         )
 
 
-def _grid(height: int, width: int) -> np.ndarray:
-    rows = np.broadcast_to(np.arange(height, dtype=np.int32)[:, None], (height, width))
-    cols = np.broadcast_to(np.arange(width, dtype=np.int32)[None, :], (height, width))
-    return np.stack((rows, cols), axis=-1)
-
-
-def crop_window(grid: Any, size: tuple[int, int]) -> tuple[int, int, int, int]:
-    """The window ``(top, left, height, width)`` a transformed coordinate grid stands for.
-
-    Raises:
-        RuntimeError: The grid is not an unmoved window of ``size`` (a transform moved the
-            images or the disparity without it).
-
-    Shape:
-        - grid: (h, w, 2), rows then columns
-    """
-    g = grid if isinstance(grid, Tensor) else torch.from_numpy(np.ascontiguousarray(grid))
-    g = g.to(torch.int64)
-    h, w = size
-    if g.dim() != 3 or tuple(g.shape) != (h, w, 2):
-        raise RuntimeError(
-            f"{GRID_KEY}: expected the disparity's window ({h}, {w}, 2) after the transforms, "
-            f"got {tuple(g.shape)}; a transform moved pixels without the target"
-        )
-    top, left = int(g[0, 0, 0]), int(g[0, 0, 1])
-    want_r = torch.arange(top, top + h).view(h, 1).expand(h, w)
-    want_c = torch.arange(left, left + w).view(1, w).expand(h, w)
-    if not (torch.equal(g[..., 0], want_r) and torch.equal(g[..., 1], want_c)):
-        raise RuntimeError(
-            f"{GRID_KEY}: expected a plain window at ({top}, {left}) after the transforms, got "
-            "moved coordinates; a transform flipped, scaled or padded pixels without the target"
-        )
-    return top, left, h, w
-
-
 class _WithGrid:
     """Runs the config's transforms on a sample that carries a coordinate grid."""
 
@@ -178,7 +137,7 @@ class _WithGrid:
     def __call__(self, sample: dict[str, Any]) -> dict[str, Any]:
         h, w = np.shape(sample["left"])[:2]
         self.size = (int(h), int(w))
-        sample[GRID_KEY] = _grid(int(h), int(w))
+        sample[GRID_KEY] = coordinate_grid(int(h), int(w))
         return self.inner(sample)
 
 
@@ -203,8 +162,10 @@ def target_dataset(base: type, config: MidasConfig, num_bins: int) -> type:
             super().__init__(data_info, data_cfg, mode)
             self.midas_targets = mode == "training" and self.transform is not None and not config.online
             if mode == "training" and self.transform is not None and config.online:
-                check_online_transforms([type(t).__name__ for t in getattr(self.transform, "transforms", [])])
-                self.transform = CleanTwin(self.transform)  # targets are built in the training step
+                check_online_transforms([type(t).__name__ for t in getattr(self.transform, "transforms", [])],
+                                        config.online_windows)
+                window = (num_bins, config.online_margin) if config.online_windows else None
+                self.transform = CleanTwin(self.transform, window)  # targets are built in the training step
             if self.midas_targets:
                 check_transforms([type(t).__name__ for t in getattr(self.transform, "transforms", [])])
                 self.transform = _WithGrid(self.transform)
@@ -220,7 +181,7 @@ def target_dataset(base: type, config: MidasConfig, num_bins: int) -> type:
                 return sample
             grid = sample.pop(GRID_KEY)
             disp_hw = tuple(int(s) for s in np.shape(sample["disp"])[-2:])
-            top, left, h, w = crop_window(grid, disp_hw)  # type: ignore[arg-type]
+            top, left, h, w = grid_window(grid, disp_hw)  # type: ignore[arg-type]
             path = self.midas_cache_file(idx)
             shape = read_target_shape(path)
             if shape[2:] != self.transform.size:

@@ -35,9 +35,10 @@ from ..io.images import IMAGENET_MEAN, IMAGENET_STD
 from ..offline.ensemble import load_ensemble
 from ..offline.inference import autocast_dtype
 from ..offline.stages import run_members
-from ..online import OnlineTarget
+from ..online import OnlineTarget, crop_window
 from ..target import MidasTarget
 from .config import MidasConfig
+from .grid import coordinate_grid, grid_window
 
 __all__ = [
     "CLEAN_LEFT",
@@ -45,16 +46,25 @@ __all__ = [
     "FORMAT_TRANSFORMS",
     "GEOMETRIC_TRANSFORMS",
     "PHOTOMETRIC_TRANSFORMS",
+    "WINDOW_CROPS",
+    "WINDOW_KEY",
     "CleanTwin",
     "OnlineTargets",
     "check_online_transforms",
     "input_map",
     "load_members",
     "online_note",
+    "window_crop",
 ]
 
-#: Keys of the un-jittered images in a sample (only when the pipeline jitters).
+#: Keys of the members' images in a sample (when the pipeline jitters or the members' window
+#: is cut around the crop).
 CLEAN_LEFT, CLEAN_RIGHT = "midas_clean_left", "midas_clean_right"
+#: Key of the members' window in a sample: (valid height, valid width, crop row, crop column)
+#: in the padded window images, int64 (only with a window).
+WINDOW_KEY = "midas_window"
+#: Crops the members' window can be cut around (they cut every key, so a grid locates them).
+WINDOW_CROPS: frozenset[str] = frozenset({"RandomCrop", "RightBottomCrop"})
 #: Transforms that change the images' values only; the members skip them.
 PHOTOMETRIC_TRANSFORMS: frozenset[str] = frozenset({"StereoColorJitter", "RandomErase"})
 #: Layout and scaling of the images (undone for the members by :func:`input_map`).
@@ -66,12 +76,13 @@ GEOMETRIC_TRANSFORMS: frozenset[str] = frozenset(
 )
 
 
-def check_online_transforms(names: Sequence[str]) -> None:
+def check_online_transforms(names: Sequence[str], windows: bool = False) -> None:
     """Refuse transforms the plug-in does not know (it cannot tell whether the members should
-    see them, nor how they scale the images).
+    see them, nor how they scale the images), and with ``windows`` a pipeline whose crop the
+    members' window cannot follow (:func:`window_crop`).
 
     Raises:
-        ValueError: Naming the unknown transforms.
+        ValueError: Naming the unknown transforms, or what follows the crop.
     """
     known = PHOTOMETRIC_TRANSFORMS | FORMAT_TRANSFORMS | GEOMETRIC_TRANSFORMS
     bad = [n for n in names if n not in known]
@@ -80,19 +91,29 @@ def check_online_transforms(names: Sequence[str]) -> None:
             f"DATA_CONFIG.DATA_TRANSFORM.TRAINING: expected transforms among {', '.join(sorted(known))} "
             f"with MIDAS.ONLINE_ENSEMBLE, got unknown {bad}"
         )
+    if windows:
+        window_crop(names)
 
 
-def online_note(names: Sequence[str], spec: str) -> str:
-    """The start-up log line of online targets: what the members see, what is allowed."""
+def online_note(names: Sequence[str], spec: str, margin: int | None) -> str:
+    """The start-up log line of online targets: what the members see, what is allowed
+    (``margin``: the window's, or None without windows)."""
     moved = sorted({n for n in names if n in GEOMETRIC_TRANSFORMS})
     jitter = [n for n in names if n in PHOTOMETRIC_TRANSFORMS]
     seen = (
         f"members see un-jittered copies (before {', '.join(jitter)})" if jitter
         else "members see the student's images"
     )
+    crop = window_crop(names) if margin is not None else None
+    where = (
+        f"on a window around the {names[crop]} (D more on the left, {margin} px margin, clipped to the image)"
+        if crop is not None else
+        "on the crop itself (MIDAS.ONLINE_WINDOWS: false)" if margin is None else "on the images as they are (no crop)"
+    )
     return (
         f"online targets from {spec} (MIDAS.ONLINE_ENSEMBLE), built in the training step after the "
-        f"transforms: geometric transforms allowed ({', '.join(moved) or 'none in this config'}); {seen}"
+        f"transforms: geometric transforms allowed ({', '.join(moved) or 'none in this config'}); {seen}, "
+        f"{where}"
     )
 
 
@@ -106,19 +127,66 @@ def _set_rng(state: tuple[Any, Any, Tensor]) -> None:
     torch.set_rng_state(state[2])
 
 
-class CleanTwin:
-    """Runs the config's transforms and keeps un-jittered images (see the module docstring)."""
+def _same_rng(a: tuple[Any, Any, Tensor], b: tuple[Any, Any, Tensor]) -> bool:
+    return (
+        a[0] == b[0]
+        and all(np.array_equal(x, y) for x, y in zip(a[1], b[1], strict=True))
+        and torch.equal(a[2], b[2])
+    )
 
-    def __init__(self, inner: Callable[[dict[str, Any]], dict[str, Any]]) -> None:
+
+def window_crop(names: Sequence[str]) -> int | None:
+    """Index of the crop the members' window is cut around (``MIDAS.ONLINE_WINDOWS``): the last
+    geometric transform, when it crops (:data:`WINDOW_CROPS`); None when the pipeline does
+    not crop (the members see the student's images).
+
+    Raises:
+        ValueError: A geometric transform after the last crop, or a last crop that may pad
+            (``CropOrPad``): the window could not follow it.
+    """
+    geometric = [i for i, n in enumerate(names) if n in GEOMETRIC_TRANSFORMS]
+    crops = [i for i in geometric if names[i] in WINDOW_CROPS | {"CropOrPad"}]
+    if not crops:
+        return None
+    last = crops[-1]
+    after = [names[i] for i in geometric if i > last]
+    if after or names[last] not in WINDOW_CROPS:
+        got = f"{', '.join(after)} after {names[last]}" if after else names[last]
+        raise ValueError(
+            "MIDAS.ONLINE_WINDOWS: expected the crop (one of "
+            f"{', '.join(sorted(WINDOW_CROPS))}) as the last geometric transform of "
+            f"DATA_CONFIG.DATA_TRANSFORM.TRAINING, got {got}; set MIDAS.ONLINE_WINDOWS: false to run "
+            "the members on the crop itself"
+        )
+    return last
+
+
+class CleanTwin:
+    """Runs the config's transforms and keeps un-jittered images for the members, on a window
+    around the crop when ``window`` is given (see the module docstring).
+
+    Args:
+        inner: The config's transforms (OpenStereo's ``Compose``).
+        window: ``(num_bins, margin)`` of the members' window (:func:`midas_loss.online.
+            crop_window`), or None: the members see the crop itself.
+    """
+
+    def __init__(self, inner: Callable[[dict[str, Any]], dict[str, Any]], window: tuple[int, int] | None = None) -> None:
         self.inner = inner
         self.transforms = list(getattr(inner, "transforms", []))
         names = [type(t).__name__ for t in self.transforms]
-        self.first = next((i for i, n in enumerate(names) if n in PHOTOMETRIC_TRANSFORMS), None)
+        self.window = window
+        self.crop = window_crop(names) if window is not None else None
+        starts = [i for i, n in enumerate(names) if n in PHOTOMETRIC_TRANSFORMS]
+        if self.crop is not None:
+            starts.append(self.crop)
+        self.first = min(starts, default=None)
 
     def __call__(self, sample: dict[str, Any]) -> dict[str, Any]:
         if self.first is None:
             return self.inner(sample)
         twin: dict[str, Any] | None = None
+        where: tuple[int, int, int, int] | None = None
         for i, t in enumerate(self.transforms):
             if i == self.first:
                 twin = {k: (np.array(v, copy=True) if k in ("left", "right") else v) for k, v in sample.items()}
@@ -129,11 +197,48 @@ class CleanTwin:
             sample = t(sample)
             after = _rng_state()
             _set_rng(start)
-            twin = t(twin)
+            if i == self.crop:
+                twin, where = self._cut(t, twin)
+                if not _same_rng(_rng_state(), after):
+                    raise RuntimeError(
+                        f"MIDAS.ONLINE_WINDOWS: {type(t).__name__} drew other random numbers on a coordinate "
+                        "grid than on the sample, so its crop cannot be located; set MIDAS.ONLINE_WINDOWS: false"
+                    )
+            else:
+                twin = t(twin)
             _set_rng(after)
         assert twin is not None
         sample[CLEAN_LEFT], sample[CLEAN_RIGHT] = twin["left"], twin["right"]
+        if where is not None:
+            sample[WINDOW_KEY] = torch.tensor(where, dtype=torch.int64)
         return sample
+
+    def _cut(self, crop: Callable[[dict[str, Any]], dict[str, Any]], twin: dict[str, Any]) -> tuple[
+            dict[str, Any], tuple[int, int, int, int]]:
+        """The members' window of ``twin``'s images around the crop ``crop`` takes (its random
+        draws replayed on a coordinate grid), padded to one shape per crop size.
+
+        Returns:
+            The window images, and ``(valid height, valid width, crop row, crop column)`` in
+            the padded window.
+        """
+        assert self.window is not None
+        num_bins, margin = self.window
+        height, width = np.shape(twin["left"])[:2]
+        grid = coordinate_grid(height, width)
+        probe = crop({"left": grid, "right": grid})
+        ch, cw = np.shape(probe["left"])[:2]
+        y1, x1, _, _ = grid_window(probe["left"], (ch, cw))
+        dy = int(probe["right"][0, 0, 0]) - y1  # the right image's row jitter (RandomCrop Y_JITTER)
+        top, lft, bot, rgt = crop_window((y1, x1, ch, cw), (height, width), num_bins, margin)
+        top, bot = max(top, -dy), min(bot, height - dy)
+        out: dict[str, Any] = {}
+        for key, rows in (("left", slice(top, bot)), ("right", slice(top + dy, bot + dy))):
+            image = np.asarray(twin[key])
+            padded = np.zeros((ch + 2 * margin, cw + num_bins + 2 * margin, *image.shape[2:]), image.dtype)
+            padded[: bot - top, : rgt - lft] = image[rows, lft:rgt]
+            out[key] = padded
+        return out, (bot - top, rgt - lft, y1 - top, x1 - lft)
 
 
 def input_map(transforms: Sequence[Mapping[str, Any]], normalize: str) -> tuple[Tensor, Tensor]:
@@ -191,14 +296,16 @@ class OnlineTargets:
 
     Args:
         members: The frozen members, on the training device.
-        config: The ``MIDAS:`` section (preset, precision, normalisation, slots).
+        config: The ``MIDAS:`` section (preset, precision, normalisation, slots, margin).
         max_disp: ``MODEL.MAX_DISP``.
         transforms: The config's ``DATA_TRANSFORM.TRAINING`` list (for :func:`input_map`).
 
     Shape:
-        - input_data["left"], ["right"] (or the clean copies): (B, 3, H, W)
-        - input_data["disp"]: (B, H, W)
-        - output: (B, K, 3, H, W), float32, on the images' device
+        - input_data["left"], ["right"] (or the members' copies): (B, 3, h, w); the members'
+          copies on windows: (B, 3, h + 2 margin, w + D + 2 margin), with
+          input_data[WINDOW_KEY]: (B, 4)
+        - input_data["disp"]: (B, h, w)
+        - output: (B, K, 3, h, w), float32, on the images' device
     """
 
     def __init__(
@@ -207,7 +314,7 @@ class OnlineTargets:
         self.config = config
         self.online = OnlineTarget(
             list(members), num_bins=max_disp, target=MidasTarget(preset=config.preset),  # type: ignore[arg-type]
-            precision=config.online_precision,  # type: ignore[arg-type]
+            margin=config.online_margin, precision=config.online_precision,  # type: ignore[arg-type]
         )
         self.scale, self.shift = input_map(transforms, config.online_normalize)
 
@@ -218,5 +325,15 @@ class OnlineTargets:
         disp = input_data["disp"].float()
         if disp.dim() == 4:
             disp = disp.squeeze(1)
-        params = self.online(left.float() * scale + shift, right.float() * scale + shift, disp)
+        left, right = left.float() * scale + shift, right.float() * scale + shift
+        if WINDOW_KEY not in input_data:
+            params = self.online(left, right, disp)
+        else:  # each sample's valid window, and the crop in it
+            h, w = int(disp.shape[-2]), int(disp.shape[-1])
+            where = [tuple(int(v) for v in row) for row in input_data[WINDOW_KEY].tolist()]
+            params = self.online(
+                [left[i, :, :vh, :vw] for i, (vh, vw, _, _) in enumerate(where)],
+                [right[i, :, :vh, :vw] for i, (vh, vw, _, _) in enumerate(where)],
+                disp, [(cy, cx, h, w) for _, _, cy, cx in where],
+            )
         return pad_slots(params, self.config.num_slots or max(1, int(params.shape[1])))

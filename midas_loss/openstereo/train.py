@@ -123,7 +123,7 @@ def prepare(root: str, cfg_file: str, *, force: bool = False, cpu: bool = False,
     done = register(cfgs, midas, cpu=cpu)
     if midas is not None and midas.online and int(os.environ.get("RANK", "0")) == 0:
         names = [str(t.get("NAME")) for t in cfgs["DATA_CONFIG"]["DATA_TRANSFORM"].get("TRAINING") or []]
-        print("midas_loss.openstereo: " + online_note(names, str(midas.online_ensemble)), flush=True)
+        print("midas_loss.openstereo: " + online_note(names, str(midas.online_ensemble), midas.online_margin if midas.online_windows else None), flush=True)
     return done
 
 

@@ -163,7 +163,7 @@ def register(cfgs: Mapping[str, Any], midas: MidasConfig | None, *, cpu: bool = 
             )
         if midas.online:  # before any member is loaded
             transforms = cfgs["DATA_CONFIG"]["DATA_TRANSFORM"].get("TRAINING") or []
-            check_online_transforms([str(t.get("NAME")) for t in transforms])
+            check_online_transforms([str(t.get("NAME")) for t in transforms], midas.online_windows)
         weights = midas.head_weights or spec.weights
         if len(weights) != spec.heads:
             raise ValueError(
