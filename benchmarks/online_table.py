@@ -20,8 +20,9 @@ and over the crop's D leftmost columns, and the share of pixels whose target dif
 
 Usage::
 
-    python benchmarks/online_table.py           # about 2 minutes on 2 idle cores (more when loaded)
+    python benchmarks/online_table.py           # about 35 s on 2 idle cores (more when loaded)
     python benchmarks/online_table.py --quick   # seconds (the smoke test's size)
+    python benchmarks/online_table.py --only steps --device cuda   # Table 1 on a GPU
 """
 
 from __future__ import annotations
@@ -79,6 +80,7 @@ def _make_step(net: torch.nn.Module, opt: torch.optim.Optimizer, loss_fn: Mixtur
             kmax = max(t.shape[0] for t in k)
             empty = torch.tensor([0.0, 0.0, 1.0]).view(1, 3, 1, 1)
             params = torch.stack([torch.cat([t.float(), empty.expand(kmax - t.shape[0], 3, h, w)]) for t in k])
+            params = params.to(cd.device)
         elif crops is None:
             params = online(cl, cr, cd)
         else:
@@ -88,33 +90,49 @@ def _make_step(net: torch.nn.Module, opt: torch.optim.Optimizer, loss_fn: Mixtur
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
+        if cd.device.type == "cuda":
+            torch.cuda.synchronize(cd.device)
 
     return step
 
 
-def step_table(d: int, sizes: list[tuple[int, int, int]], members: list[int], steps: int, margin: int,
-               target: MidasTarget) -> None:
-    from _memory import peak_extra_mib
+def _peak_extra_mib(fn: Callable[[], object], device: torch.device) -> float:
+    """Peak memory of ``fn`` above what was in use before it: resident size on the CPU,
+    allocated device memory on CUDA."""
+    if device.type != "cuda":
+        from _memory import peak_extra_mib
 
-    print(f"\nTable 1: training step, TinyStereoNet(D={d}), cache vs online (margin {margin}), {steps} steps per row")
-    print(f"{'B x h x w':<12} {'targets':<16} {'ms/step':>9} {'ratio':>7} {'+RSS MiB':>9}")
+        return peak_extra_mib(fn)[1]
+    torch.cuda.synchronize(device)
+    base = torch.cuda.memory_allocated(device)
+    torch.cuda.reset_peak_memory_stats(device)
+    fn()
+    return (torch.cuda.max_memory_allocated(device) - base) / 2**20
+
+
+def step_table(d: int, sizes: list[tuple[int, int, int]], members: list[int], steps: int, margin: int,
+               target: MidasTarget, device: torch.device) -> None:
+    mem = "+RSS MiB" if device.type != "cuda" else "+mem MiB"
+    print(f"\nTable 1: training step on {device}, TinyStereoNet(D={d}), cache vs online (margin {margin}), "
+          f"{steps} steps per row")
+    print(f"{'B x h x w':<12} {'targets':<16} {'ms/step':>9} {'ratio':>7} {mem:>9}")
     for b, h, w in sizes:
         full = (h + 2 * margin, w + d + 2 * margin)
-        left, right, disp = _pairs(b, *full, seed=100, high=d - 4)
+        left, right, disp = (x.to(device) for x in _pairs(b, *full, seed=100, high=d - 4))
         crops = _crops(b, full, (h, w), seed=1)
         cl, cr, cd = _cut(left, crops), _cut(right, crops), _cut(disp, crops)
-        ref_members = [TinyStereoNet(d, width=16, seed=10 + i).eval() for i in range(max(members))]
+        ref_members = [TinyStereoNet(d, width=16, seed=10 + i).to(device).eval() for i in range(max(members))]
         with tempfile.TemporaryDirectory() as tmp:  # the cache: full-image targets, float16 npz
             builder = OnlineTarget(ref_members[:2], num_bins=d, target=target, pad_to=8)
             paths = []
             for i in range(b):
                 path = os.path.join(tmp, f"{i}.npz")
-                save_target(path, builder(left[i : i + 1], right[i : i + 1], disp[i : i + 1])[0], {"num_bins": d})
+                save_target(path, builder(left[i : i + 1], right[i : i + 1], disp[i : i + 1])[0].cpu(), {"num_bins": d})
                 paths.append(path)
             base_ms = None
             rows = ["cache", f"online {members[0]}, crop", *[f"online {m}" for m in members]]
             for what in rows:
-                net = TinyStereoNet(d, seed=0).train()
+                net = TinyStereoNet(d, seed=0).to(device).train()
                 opt = torch.optim.Adam(net.parameters(), lr=1e-3)
                 loss_fn = MixtureLaplacianCE(d, from_logits=True)
                 online = None if what == "cache" else OnlineTarget(
@@ -125,7 +143,7 @@ def step_table(d: int, sizes: list[tuple[int, int, int]], members: list[int], st
                                   (left, right, cl, cr, cd))
                 step()  # warm-up
                 t0 = time.perf_counter()
-                _, extra = peak_extra_mib(lambda step=step: [step() for _ in range(steps)])
+                extra = _peak_extra_mib(lambda step=step: [step() for _ in range(steps)], device)
                 ms = (time.perf_counter() - t0) / steps * 1e3
                 base_ms = base_ms or ms
                 print(f"{f'{b} x {h} x {w}':<12} {what:<16} {ms:>9.0f} {ms / base_ms:>6.2f}x {extra:>9.0f}", flush=True)
@@ -184,6 +202,7 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="tiny sizes (seconds; the smoke test)")
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     ap.add_argument("--only", choices=["steps", "windows"], help="run one table")
+    ap.add_argument("--device", default="cpu", help="device of the step table (cpu, cuda, ...)")
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -194,11 +213,12 @@ def main() -> None:
     start = time.perf_counter()
     target = MidasTarget(backend="torch" if args.quick else "auto")  # quick: no kernel compilation
     if args.quick:
-        step_table(8, [(1, 8, 16)], [2], steps=1, margin=2, target=target)
+        step_table(8, [(1, 8, 16)], [2], steps=1, margin=2, target=target, device=torch.device(args.device))
         window_table(2, 8, 1, 1, (16, 40), (8, 16), [0, 4], target=target)
     else:
         if args.only != "windows":
-            step_table(32, [(4, 32, 64), (4, 48, 96), (2, 96, 192)], [2, 4], steps=10, margin=16, target=target)
+            step_table(32, [(4, 32, 64), (4, 48, 96), (2, 96, 192)], [2, 4], steps=10, margin=16, target=target,
+                       device=torch.device(args.device))
         if args.only != "steps":
             window_table(2, 32, 40, 4, (48, 160), (32, 64), [0, 4, 8, 16], target=target)
     print(f"\ntotal {time.perf_counter() - start:.0f} s, load average {os.getloadavg()[0]:.2f} at the end")
