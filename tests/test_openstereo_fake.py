@@ -211,8 +211,11 @@ def test_members_from_fake_checkpoints(tree: Path, data: dict[str, Path], tmp_pa
     os.environ.get("MIDAS_OPENSTEREO_DDP") != "1",
     reason="about 25 s on 2 cores (two fresh interpreters): set MIDAS_OPENSTEREO_DDP=1",
 )
-def test_two_process_ddp_step_with_the_launcher(data: dict[str, Path], tmp_path: Path) -> None:
-    cfg = T.write_config(tmp_path / "ddp.yaml", "GwcNet", data["root"], max_disp=D, midas=_midas(data), batch=1)
+@pytest.mark.parametrize("targets", ["cache", "online"])
+def test_two_process_ddp_step_with_the_launcher(tree: Path, data: dict[str, Path], tmp_path: Path, targets: str) -> None:
+    """Online: every rank loads the members itself and builds its own targets."""
+    midas = _midas(data) if targets == "cache" else {"ONLINE_ENSEMBLE": T.fake_ensemble(data, tmp_path, D)}
+    cfg = T.write_config(tmp_path / "ddp.yaml", "GwcNet", data["root"], max_disp=D, midas=midas, batch=1)
     start = time.monotonic()
     proc = subprocess.run(
         [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",

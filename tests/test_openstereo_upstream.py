@@ -177,9 +177,14 @@ def test_one_step_without_midas_is_upstream(tree: Path, tmp_path: Path, name: st
     assert float(loss) == pytest.approx(ref, rel=1e-6, abs=1e-6)
 
 
-def test_two_process_gloo_ddp_step(checkout: Path, tmp_path: Path) -> None:
+@pytest.mark.parametrize("targets", ["cache", "online"])
+def test_two_process_gloo_ddp_step(tree: Path, tmp_path: Path, targets: str) -> None:
+    """Online: every rank loads the members itself (weights_only) and builds its targets."""
+    checkout = tree
     root, cache = _data(tmp_path, "GwcNet")
-    cfg = _config(checkout, tmp_path, "GwcNet", root, {"CACHE_DIR": str(cache), "ESTIMATOR": "dme"})
+    midas = ({"CACHE_DIR": str(cache)} if targets == "cache"
+             else {"ONLINE_ENSEMBLE": f"{_online_ensemble(tree, tmp_path)}:members"})
+    cfg = _config(checkout, tmp_path, "GwcNet", root, {**midas, "ESTIMATOR": "dme"})
     data = yaml.safe_load(cfg.read_text())
     data["OPTIMIZATION"]["BATCH_SIZE_PER_GPU"] = 1
     cfg.write_text(yaml.safe_dump(data))
@@ -204,17 +209,15 @@ def test_two_process_gloo_ddp_step(checkout: Path, tmp_path: Path) -> None:
     assert "Loss:" in logs and "metrics" in logs, logs[-3000:]
 
 
-@pytest.mark.parametrize("windows", [True, False])
-def test_one_step_with_online_targets(tree: Path, tmp_path: Path, windows: bool) -> None:
-    """GwcNet trained against targets built in the step by two GwcNet members (random weights,
-    loaded from checkpoints with weights_only=True), with upstream's StereoColorJitter,
-    RandomErase and RandomScale before the crop and Y_JITTER in it: refused with a cache, allowed
-    online; the members see the un-jittered copy, on a window around the crop or on the crop."""
+def _online_ensemble(tree: Path, tmp_path: Path) -> str:
+    """A spec file of two GwcNet members (random weights) saved as checkpoints, which
+    ``member(...)`` loads with weights_only=True."""
+    from easydict import EasyDict
+    from stereo.utils import common_utils
+
     from midas_loss.openstereo import member
     from midas_loss.openstereo.models import MODELS
-    from midas_loss.openstereo.online import CLEAN_LEFT, CLEAN_RIGHT, WINDOW_KEY
 
-    root, _ = _data(tmp_path, "GwcNet")
     src, _, _, max_disp, _ = CASES["GwcNet"]
     m_cfg = tmp_path / "member.yaml"
     base = yaml.safe_load((tree / src).read_text())
@@ -222,9 +225,6 @@ def test_one_step_with_online_targets(tree: Path, tmp_path: Path, windows: bool)
     m_cfg.write_text(yaml.safe_dump(base))
     member(str(m_cfg), None, repo=str(tree))  # imports the model module (stand-ins included)
     net_cls = importlib.import_module(MODELS["GwcNet"].trainer_module).__all__["GwcNet"]
-    from easydict import EasyDict
-    from stereo.utils import common_utils
-
     paths = []
     for seed in (0, 1):
         torch.manual_seed(seed)
@@ -234,6 +234,20 @@ def test_one_step_with_online_targets(tree: Path, tmp_path: Path, windows: bool)
     ens = tmp_path / "ensemble.py"
     ens.write_text("from midas_loss.openstereo import member\n"
                    f"def members():\n    return [member({str(m_cfg)!r}, p, repo={str(tree)!r}) for p in {paths!r}]\n")
+    return str(ens)
+
+
+@pytest.mark.parametrize("windows", [True, False])
+def test_one_step_with_online_targets(tree: Path, tmp_path: Path, windows: bool) -> None:
+    """GwcNet trained against targets built in the step by two GwcNet members (random weights,
+    loaded from checkpoints with weights_only=True), with upstream's StereoColorJitter,
+    RandomErase and RandomScale before the crop and Y_JITTER in it: refused with a cache, allowed
+    online; the members see the un-jittered copy, on a window around the crop or on the crop."""
+    from midas_loss.openstereo.online import CLEAN_LEFT, CLEAN_RIGHT, WINDOW_KEY
+
+    root, _ = _data(tmp_path, "GwcNet")
+    max_disp = CASES["GwcNet"][3]
+    ens = _online_ensemble(tree, tmp_path)
     cfg = _config(tree, tmp_path, "GwcNet", root, {"ONLINE_ENSEMBLE": f"{ens}:members", "ONLINE_WINDOWS": windows})
     data = yaml.safe_load(cfg.read_text())
     data["DATA_CONFIG"]["DATA_TRANSFORM"]["TRAINING"][:0] = [

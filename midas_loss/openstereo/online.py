@@ -188,8 +188,10 @@ class CleanTwin:
         twin: dict[str, Any] | None = None
         where: tuple[int, int, int, int] | None = None
         for i, t in enumerate(self.transforms):
-            if i == self.first:
-                twin = {k: (np.array(v, copy=True) if k in ("left", "right") else v) for k, v in sample.items()}
+            if i == self.first:  # the crop itself reads the images only: no copy when it comes first
+                copy = i != self.crop
+                twin = {k: ((np.array(v, copy=True) if copy else np.asarray(v)) if k in ("left", "right") else v)
+                        for k, v in sample.items()}
             if twin is None or type(t).__name__ in PHOTOMETRIC_TRANSFORMS:
                 sample = t(sample)
                 continue
