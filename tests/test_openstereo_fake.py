@@ -119,6 +119,34 @@ def test_refused_transform_and_unsupported_model(tree: Path, data: dict[str, Pat
         _trainer(data, "IGEV", _midas(data, ESTIMATOR="dme"))
 
 
+def test_start_up_checks_every_cache_file(tree: Path, data: dict[str, Path], tmp_path: Path) -> None:
+    """Each training sample's file, not only the first: the second one missing, built for other
+    bins or with another preset is refused at start-up, naming OpenStereo's setting."""
+    import shutil
+
+    from midas_loss.io import load_target, save_target
+
+    lines = (data["root"] / T.SPLIT).read_text().split()
+    second = Path(lines[5]).with_suffix(".npz")  # the second sample's disparity, mirrored
+    cases = [
+        (None, r"MIDAS.CACHE_DIR: expected a cache file for every training sample, but 1 of 2 have none in .*"
+               r"\(generate them: midas-loss generate --root DATA_PATH --out "),
+        ({"num_bins": 16}, r"MODEL.MAX_DISP: expected the 16 disparity bins the cache was generated for \(1 file"),
+        ({"num_bins": D, "settings": {"preset": "official"}},
+         r"MIDAS.PRESET: expected 'official', the preset of the cached targets \(1 file\(s\), .* got MIDAS.PRESET paper"),
+    ]
+    for i, (meta, message) in enumerate(cases):
+        cache = tmp_path / f"cache{i}"
+        shutil.copytree(data["cache"], cache)
+        params = load_target(str(cache / second))
+        (cache / second).unlink()
+        if meta is not None:
+            save_target(cache / second, params, meta)
+        T.use_tree(T.FAKE_TREE)
+        with pytest.raises(ValueError, match=message):
+            _trainer(data, "GwcNet", {"CACHE_DIR": str(cache)})
+
+
 def test_self_test_fails_loudly_on_another_layout(tree: Path, data: dict[str, Path]) -> None:
     trainer = _trainer(data, "GwcNet", _midas(data))
     model = trainer.model

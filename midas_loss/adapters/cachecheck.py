@@ -27,7 +27,7 @@ from ..io.cache import CacheFileError, read_metadata
 from ..io.filelist import read_filelist
 from .keys import AmbiguousTargetError, cache_index, find_target
 
-__all__ = ["CacheReport", "check_cache", "training_disparities"]
+__all__ = ["ADAPTER_NAMES", "CacheNames", "CacheReport", "check_cache", "training_disparities"]
 
 _SHOWN = 3
 
@@ -35,6 +35,28 @@ _SHOWN = 3
 def _some(items: Sequence[str]) -> str:
     more = f", ... ({len(items)} in all)" if len(items) > _SHOWN else ""
     return ", ".join(items[:_SHOWN]) + more
+
+
+@dataclasses.dataclass(frozen=True)
+class CacheNames:
+    """How a training front end names what :class:`CacheReport`'s messages refer to.
+
+    Attributes:
+        cache: The cache folder's setting.
+        maxdisp: The number of bins' setting.
+        preset: The preset's setting.
+        generate: The ``midas-loss generate`` command line that writes the cache (its ``--out``
+            is the cache folder).
+    """
+
+    cache: str = "--midas-cache"
+    maxdisp: str = "--maxdisp"
+    preset: str = "--preset"
+    generate: str = "midas-loss generate --list LIST --root DATAPATH"
+
+
+#: The patched repositories' flags (the default).
+ADAPTER_NAMES = CacheNames()
 
 
 @dataclasses.dataclass(frozen=True)
@@ -54,6 +76,7 @@ class CacheReport:
         preset: The run's ``--preset``.
         stale: Why files were built by another target algorithm than this package's (see
             :func:`~midas_loss.io.algorithm.algorithm_problem`) -> those files.
+        names: How the messages name the settings (the adapters' flags by default).
     """
 
     cache: str
@@ -67,39 +90,40 @@ class CacheReport:
     maxdisp: int
     preset: str
     stale: dict[str, tuple[str, ...]] = dataclasses.field(default_factory=dict)
+    names: CacheNames = ADAPTER_NAMES
 
     def problems(self) -> list[str]:
         """One line per reason to refuse the run (empty when the cache fits)."""
+        n = self.names
         out: list[str] = []
         if self.missing:
             out.append(
-                f"--midas-cache: expected a cache file for every training sample, but "
+                f"{n.cache}: expected a cache file for every training sample, but "
                 f"{len(self.missing)} of {self.samples} have none in {self.cache}, e.g. "
-                f"{_some(self.missing)} (generate them: midas-loss generate --list LIST "
-                f"--root DATAPATH --out {self.cache})"
+                f"{_some(self.missing)} (generate them: {n.generate} --out {self.cache})"
             )
         if self.unreadable:
             out.append(
-                f"--midas-cache: {len(self.unreadable)} cache file(s) of the training samples "
+                f"{n.cache}: {len(self.unreadable)} cache file(s) of the training samples "
                 f"cannot be used: {_some(self.unreadable)}"
             )
         for bins, files in sorted(self.bins.items()):
             if bins != self.maxdisp:
                 out.append(
-                    f"--maxdisp: expected the {bins} disparity bins the cache was generated "
-                    f"for ({len(files)} file(s), e.g. {files[0]}), got --maxdisp {self.maxdisp}"
+                    f"{n.maxdisp}: expected the {bins} disparity bins the cache was generated "
+                    f"for ({len(files)} file(s), e.g. {files[0]}), got {n.maxdisp} {self.maxdisp}"
                 )
         for preset, files in sorted(self.presets.items()):
             if preset != self.preset:
                 out.append(
-                    f"--preset: expected {preset!r}, the preset of the cached targets "
-                    f"({len(files)} file(s), e.g. {files[0]}), got --preset {self.preset}"
+                    f"{n.preset}: expected {preset!r}, the preset of the cached targets "
+                    f"({len(files)} file(s), e.g. {files[0]}), got {n.preset} {self.preset}"
                 )
         for why, files in sorted(self.stale.items()):
             out.append(
-                f"--midas-cache: expected targets of this midas-loss's target algorithm, but "
+                f"{n.cache}: expected targets of this midas-loss's target algorithm, but "
                 f"{len(files)} cache file(s) were {why} (e.g. {_some(files)}); regenerate them: "
-                f"midas-loss generate --list LIST --root DATAPATH --out {self.cache} --overwrite"
+                f"{n.generate} --out {self.cache} --overwrite"
             )
         return out
 
@@ -137,6 +161,7 @@ def check_cache(
     maxdisp: int,
     preset: str,
     threads: int = 8,
+    names: CacheNames = ADAPTER_NAMES,
 ) -> CacheReport:
     """Check the metadata of the cache files of a run's training samples (no target decoded).
 
@@ -147,6 +172,7 @@ def check_cache(
         maxdisp: The run's ``--maxdisp`` (the number of bins the targets must have).
         preset: The run's ``--preset``.
         threads: Threads reading the metadata.
+        names: How the report's messages name the settings.
 
     Returns:
         The :class:`CacheReport`; :meth:`CacheReport.problems` is empty when the cache fits.
@@ -156,7 +182,7 @@ def check_cache(
     """
     folder = os.fspath(cache)
     if not os.path.isdir(folder):
-        raise ValueError(f"--midas-cache: expected the folder midas-loss generate --out wrote, got {folder!r}")
+        raise ValueError(f"{names.cache}: expected the folder midas-loss generate --out wrote, got {folder!r}")
     index = cache_index(folder, refresh=True)
     missing: list[str] = []
     unreadable: list[str] = []
@@ -181,7 +207,8 @@ def check_cache(
             else:
                 bins.setdefault(int(meta["num_bins"]), []).append(path)
                 settings = meta.get("settings") or {}
-                presets.setdefault(str(settings.get("preset")), []).append(path)
+                if settings.get("preset") is not None:  # files of hand-made caches may not say
+                    presets.setdefault(str(settings["preset"]), []).append(path)
                 why = algorithm_problem(meta)
                 if why is not None:
                     stale.setdefault(why, []).append(path)
@@ -189,7 +216,7 @@ def check_cache(
         cache=folder, samples=len(disparities), files=index.count, missing=tuple(missing),
         unreadable=tuple(unreadable), bins={k: tuple(v) for k, v in bins.items()},
         presets={k: tuple(v) for k, v in presets.items()}, no_metadata=tuple(bare),
-        maxdisp=int(maxdisp), preset=preset, stale={k: tuple(v) for k, v in stale.items()},
+        maxdisp=int(maxdisp), preset=preset, stale={k: tuple(v) for k, v in stale.items()}, names=names,
     )
 
 

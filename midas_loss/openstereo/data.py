@@ -22,10 +22,11 @@ from typing import Any
 
 import numpy as np
 
+from ..adapters.cachecheck import CacheNames, CacheReport
+from ..adapters.cachecheck import check_cache as adapter_check
 from ..adapters.keys import find_target
 from ..core.slots import pad_slots
-from ..io import CacheFileError, load_target, read_metadata, read_target_shape
-from ..io.algorithm import algorithm_problem
+from ..io import CacheFileError, load_target, read_target_shape
 from .config import MidasConfig
 from .grid import GRID_KEY, coordinate_grid, grid_window
 from .loss import TARGET_KEY
@@ -33,6 +34,7 @@ from .online import CleanTwin, check_online_transforms
 
 __all__ = [
     "ALIGNED_TRANSFORMS",
+    "OPENSTEREO_NAMES",
     "REFUSED_TRANSFORMS",
     "cache_file_for",
     "check_cache",
@@ -101,29 +103,40 @@ def cache_file_for(cache_dir: str, root: str, disp_path: str) -> str:
     return find_target(cache_dir, os.path.join(root, disp_path), root)
 
 
-def check_cache(path: str, num_bins: int) -> None:
-    """Start-up check of one cache file: it reads, and its metadata (when it has any: the
-    authors' files have none) was built for ``num_bins`` bins by this package's target
-    algorithm of its preset (:func:`~midas_loss.io.algorithm.algorithm_problem`).
+#: How the cache check's messages name the settings in OpenStereo.
+OPENSTEREO_NAMES = CacheNames(
+    cache="MIDAS.CACHE_DIR", maxdisp="MODEL.MAX_DISP", preset="MIDAS.PRESET",
+    generate="midas-loss generate --root DATA_PATH",
+)
+
+
+def check_cache(cache_dir: str, root: str, disp_paths: Sequence[str], num_bins: int, preset: str) -> CacheReport:
+    """Start-up check of the cache files of every training sample, from their metadata (no
+    target decoded): each sample has a readable file, generated for ``num_bins`` bins with
+    ``preset`` by this package's target algorithm of that preset; the adapters' check
+    (:func:`midas_loss.adapters.cachecheck.check_cache`), with OpenStereo's names. Files without
+    metadata (the authors' release) are not judged.
+
+    Args:
+        cache_dir: ``MIDAS.CACHE_DIR``.
+        root: The data set's ``DATA_PATH``.
+        disp_paths: The samples' disparity paths relative to ``root`` (the split file's third
+            column).
+        num_bins: ``MODEL.MAX_DISP``.
+        preset: ``MIDAS.PRESET``.
+
+    Returns:
+        The report (no problems).
 
     Raises:
-        CacheFileError: A missing or unreadable file.
-        ValueError: Metadata for another number of bins or another target algorithm.
+        ValueError: The problems, one per line, each naming the setting and the fix.
     """
-    read_target_shape(path)
-    meta = read_metadata(path)
-    if meta is not None and meta.get("num_bins") not in (None, num_bins):
-        raise ValueError(
-            f"MIDAS.CACHE_DIR: expected targets for MODEL.MAX_DISP = {num_bins} bins, "
-            f"{path} was generated for {meta['num_bins']}"
-        )
-    stale = algorithm_problem(meta)
-    if stale is not None:
-        raise ValueError(
-            f"MIDAS.CACHE_DIR: expected targets of this midas-loss's target algorithm, {path} was "
-            f"{stale}; regenerate the cache: midas-loss generate --root DATA_PATH --out CACHE_DIR "
-            "--overwrite"
-        )
+    report = adapter_check(cache_dir, [os.path.join(root, d) for d in disp_paths], root=root, maxdisp=num_bins,
+                           preset=preset, names=OPENSTEREO_NAMES)
+    problems = report.problems()
+    if problems:
+        raise ValueError("\n".join(problems))
+    return report
 
 
 class _WithGrid:
@@ -169,8 +182,8 @@ def target_dataset(base: type, config: MidasConfig, num_bins: int) -> type:
             if self.midas_targets:
                 check_transforms([type(t).__name__ for t in getattr(self.transform, "transforms", [])])
                 self.transform = _WithGrid(self.transform)
-                if len(self.data_list):
-                    check_cache(self.midas_cache_file(0), num_bins)
+                check_cache(str(config.cache_dir), self.root, [item[2] for item in self.data_list], num_bins,
+                            config.preset)
 
         def midas_cache_file(self, idx: int) -> str:
             return cache_file_for(str(self.midas.cache_dir), self.root, self.data_list[idx][2])
