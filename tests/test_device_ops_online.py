@@ -5,6 +5,8 @@ target is built once per batch: its count does not grow with B."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import pytest
 import torch
 from torch import nn
@@ -28,7 +30,7 @@ class Member(nn.Module):
         return (self.conv(torch.cat((left, right), 1)) * 3.0).softmax(1)
 
 
-def _count(fn) -> OpCounter:  # noqa: ANN001
+def _count(fn: Callable[[], object]) -> OpCounter:
     with OpCounter() as ops:
         fn()
     return ops
