@@ -118,6 +118,7 @@ LONG_FILES = (
     "test_help.py",
     "test_compile.py",
     "test_openstereo_fake.py",
+    "test_openstereo_fake_online.py",
     "test_device_ops_official.py",
     "test_numba_backend.py",
     "test_toy_motorcycle.py",
