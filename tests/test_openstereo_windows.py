@@ -129,6 +129,7 @@ def test_config_and_start_up_note() -> None:
     assert "on a window around the RandomCrop (D more on the left, 16 px margin" in online_note(names, "s", 16)
     assert "on the crop itself (MIDAS.ONLINE_WINDOWS: false)" in online_note(names, "s", None)
     assert "on the images as they are (no crop)" in online_note(["TransposeImage"], "s", 16)
+    assert "on the images as they are (no crop)" in online_note(["RandomFlip"], "s", None)
 
 
 def test_online_targets_cut_each_samples_window(monkeypatch: pytest.MonkeyPatch) -> None:

@@ -12,8 +12,18 @@ un-jittered copy: from the first photometric transform on, a twin of the sample 
 copied) goes through every *other* transform with the random state the sample's own call
 started from, so it is cropped, scaled, flipped and normalised exactly like the sample, and
 the batch carries it under :data:`CLEAN_LEFT` / :data:`CLEAN_RIGHT`. The members see those
-images, the student the jittered ones. Cost: two more images of the crop's size per sample and
-the geometric transforms run twice on the images.
+images, the student the jittered ones. Cost: two more images per sample and the geometric
+transforms run twice on the images.
+
+Windows (``ONLINE_WINDOWS``, on by default). The members run on a window around the crop, by
+:func:`midas_loss.online.crop_window`'s rule (D more on the left, ``ONLINE_MARGIN`` around,
+clipped to the image). The window is cut at the crop (:func:`window_crop`: the last geometric
+transform), where the uncropped images still are: the twin starts there at the latest, the
+crop's random draws are replayed on a coordinate grid (:mod:`midas_loss.openstereo.grid`),
+which tells where the crop was taken and by how many rows ``Y_JITTER`` shifted the right image,
+and the twin's images become the window, zero-padded to one shape per crop size, with
+:data:`WINDOW_KEY` saying where the valid part and the crop lie in it. :class:`OnlineTargets`
+hands :class:`~midas_loss.OnlineTarget` each sample's valid window and the crop in it.
 
 The members' input is what ``midas-loss generate`` feeds (``ONLINE_NORMALIZE``: ImageNet
 normalisation by default): :func:`input_map` undoes the config's ``NormalizeImage`` /
@@ -104,12 +114,14 @@ def online_note(names: Sequence[str], spec: str, margin: int | None) -> str:
         f"members see un-jittered copies (before {', '.join(jitter)})" if jitter
         else "members see the student's images"
     )
+    crops = any(n in WINDOW_CROPS or n == "CropOrPad" for n in names)
     crop = window_crop(names) if margin is not None else None
-    where = (
-        f"on a window around the {names[crop]} (D more on the left, {margin} px margin, clipped to the image)"
-        if crop is not None else
-        "on the crop itself (MIDAS.ONLINE_WINDOWS: false)" if margin is None else "on the images as they are (no crop)"
-    )
+    if crop is not None:
+        where = f"on a window around the {names[crop]} (D more on the left, {margin} px margin, clipped to the image)"
+    elif crops:
+        where = "on the crop itself (MIDAS.ONLINE_WINDOWS: false)"
+    else:
+        where = "on the images as they are (no crop)"
     return (
         f"online targets from {spec} (MIDAS.ONLINE_ENSEMBLE), built in the training step after the "
         f"transforms: geometric transforms allowed ({', '.join(moved) or 'none in this config'}); {seen}, "
