@@ -2,6 +2,7 @@
 installed, the compiled CPU kernels (skipped cleanly without numba)."""
 
 import pytest
+import torch
 
 from midas_loss.kernels.runtime import HAVE_NUMBA
 
@@ -12,14 +13,21 @@ BACKENDS = ["torch", pytest.param("numba", marks=needs_numba)]
 
 #: As BACKENDS, plus ``"device"``: the torch code on the accelerator's schedule
 #: (``MIDAS_SCHEDULE=device``: its chunking, cummax scans, every member in one pass), the path a
-#: GPU runs. Tests take it through :func:`select_backend`.
-SCHEDULED_BACKENDS = [*BACKENDS, "device"]
+#: GPU runs, and ``"cuda"``: that code on a GPU (skipped without one). Tests take them through
+#: :func:`select_backend`.
+SCHEDULED_BACKENDS = [
+    *BACKENDS, "device",
+    pytest.param("cuda", marks=pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")),
+]
 
 
-def select_backend(backend: str, monkeypatch: pytest.MonkeyPatch) -> str:
-    """The ``backend=`` argument for a ``SCHEDULED_BACKENDS`` case; ``"device"`` sets the
-    schedule for the test and runs the torch code."""
+def select_backend(backend: str, monkeypatch: pytest.MonkeyPatch) -> tuple[str, str]:
+    """The ``backend=`` argument and the device of the inputs for a ``SCHEDULED_BACKENDS``
+    case; ``"device"`` sets the schedule for the test and runs the torch code on the CPU,
+    ``"cuda"`` runs the torch code on the GPU."""
     if backend == "device":
         monkeypatch.setenv("MIDAS_SCHEDULE", "device")
-        return "torch"
-    return backend
+        return "torch", "cpu"
+    if backend == "cuda":
+        return "torch", "cuda"
+    return backend, "cpu"

@@ -86,9 +86,9 @@ def compare_targets(members: list[torch.Tensor], label: torch.Tensor, out: torch
 def test_paper_preset_equals_reference_on_every_pixel(
     d: int, n: int, dtype: torch.dtype, backend: str, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    backend = select_backend(backend, monkeypatch)
+    backend, dev = select_backend(backend, monkeypatch)
     members, label = noisy_ensemble(3, d, n, dtype)
-    out = MidasTarget(backend=backend)(members, label)
+    out = MidasTarget(backend=backend)([m.to(dev) for m in members], label.to(dev)).cpu()
     tol = 1e-5 if dtype == torch.float32 else 1e-9
     bad = compare_targets(members, label, out, tol)
     assert not bad, f"{len(bad)} of {n} pixels differ; first: {bad[:3]}"
@@ -98,10 +98,10 @@ def test_paper_preset_equals_reference_on_every_pixel(
 def test_find_modes_equals_reference_and_one_bin_modes_sit_on_their_bins(
     d: int, n: int, dtype: torch.dtype, backend: str, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    backend = select_backend(backend, monkeypatch)
+    backend, dev = select_backend(backend, monkeypatch)
     members, _ = noisy_ensemble(1, d, n, dtype)
     prob = members[0]
-    out = find_modes(prob, backend=backend).double().numpy()
+    out = find_modes(prob.to(dev), backend=backend).cpu().double().numpy()
     tol = 1e-5 if dtype == torch.float32 else 1e-9
     one_bin = 0
     for x in range(n):
@@ -145,7 +145,7 @@ CONSTRUCTED = [
 @pytest.mark.parametrize("backend", SCHEDULED_BACKENDS)
 @pytest.mark.parametrize("dtype", DTYPES, ids=["float64", "float32"])
 def test_constructed_ties_at_the_radius(dtype: torch.dtype, backend: str, monkeypatch: pytest.MonkeyPatch) -> None:
-    backend = select_backend(backend, monkeypatch)
+    backend, dev = select_backend(backend, monkeypatch)
     d = 48
     members = [
         torch.from_numpy(np.stack([_spikes(d, CONSTRUCTED[x][0][i], dtype) for x in range(len(CONSTRUCTED))], -1))
@@ -153,7 +153,7 @@ def test_constructed_ties_at_the_radius(dtype: torch.dtype, backend: str, monkey
         for i in range(3)
     ]
     label = torch.tensor([[[lab for _, lab in CONSTRUCTED]]], dtype=dtype)
-    out = MidasTarget(backend=backend)(members, label)
+    out = MidasTarget(backend=backend)([m.to(dev) for m in members], label.to(dev)).cpu()
     assert not compare_targets(members, label, out, 1e-6)
     # The chains the reference forms, spelled out: slot 0 is the label cluster.
     counts = (out[0, :, 0, 0] > 0).sum(0).tolist()
