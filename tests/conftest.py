@@ -92,7 +92,10 @@ def pytest_sessionstart(session: object) -> None:
     torch.set_num_threads(max(1, (os.cpu_count() or 1) // count))
     from midas_loss.kernels.runtime import HAVE_NUMBA, numba_module
 
-    if HAVE_NUMBA and numba_module() is not None:
+    from midas_loss.core.schedule import device_schedule
+
+    # Under MIDAS_SCHEDULE=device nothing runs the compiled kernels (an explicit numba raises).
+    if HAVE_NUMBA and numba_module() is not None and not device_schedule(torch.device("cpu")):
         _compile_share(worker, count, os.environ.get("PYTEST_XDIST_TESTRUNUID", "run"))
 
 
