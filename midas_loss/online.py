@@ -25,6 +25,7 @@ import torch
 from torch import Tensor, nn
 
 from .core.checks import check_choice, check_number
+from .core.slots import pad_slots
 from .offline.inference import PRECISIONS, Precision, autocast_dtype
 from .offline.stages import run_members
 from .target import MidasTarget
@@ -64,6 +65,10 @@ class OnlineTarget(nn.Module):
         margin: Receptive-field margin of the window around a crop, in pixels.
         pad_to: Padding multiple of the members' input (as generation's ``--pad-to``).
         precision: The members' autocast: ``"fp32"`` (none), ``"bf16"`` or ``"fp16"``.
+        target_batch_size: How many samples' member volumes are held at once before their
+            target is built (None: the whole batch, one target call). The volumes take
+            B x M x D x h x w floats; 1 holds one sample's, at the cost of one target call per
+            sample. The parameters are the same either way (padded to one K).
 
     Shape:
         - left, right: (B, 3, H, W), the images before the student-only photometric
@@ -94,6 +99,7 @@ class OnlineTarget(nn.Module):
         margin: int = 16,
         pad_to: int = 32,
         precision: Precision = "fp32",
+        target_batch_size: int | None = None,
     ) -> None:
         super().__init__()
         if isinstance(members, nn.Module) or not isinstance(members, Sequence) or not members:
@@ -105,6 +111,10 @@ class OnlineTarget(nn.Module):
         self.margin = int(check_number("margin", margin, minimum=0, integer=True))
         self.pad_to = int(check_number("pad_to", pad_to, minimum=1, integer=True))
         check_choice("precision", precision, PRECISIONS)
+        self.target_batch_size = (
+            None if target_batch_size is None
+            else int(check_number("target_batch_size", target_batch_size, minimum=1, integer=True))
+        )
         self.precision: Precision = precision
         self.members = nn.ModuleList(members)
         self.members.requires_grad_(False)
@@ -143,7 +153,9 @@ class OnlineTarget(nn.Module):
         if disp.shape != (b, h, w):
             raise ValueError(f"disp: expected shape {(b, h, w)} (B and the crop size), got {tuple(disp.shape)}")
         vols: list[list[Tensor]] = []
+        done: list[Tensor] = []
         cast = autocast_dtype(self.precision)
+        per_call = self.target_batch_size or b
         for i, ((lf, rt), crop) in enumerate(zip(pairs, crops, strict=True)):
             y0, x0 = int(crop[0]), int(crop[1])
             height, width = int(lf.shape[1]), int(lf.shape[2])
@@ -156,10 +168,18 @@ class OnlineTarget(nn.Module):
             if d != self.num_bins:
                 raise ValueError(f"members: expected D = {self.num_bins} bins (the student's), got {d}")
             vols.append([x[:, :, y0 - top : y0 - top + h, x0 - lft : x0 - lft + w] for x in v])
+            if len(vols) == per_call or i == b - 1:
+                done.append(self._target(vols, disp[i + 1 - len(vols) : i + 1]))
+                vols = []
+        k = max(int(p.shape[1]) for p in done)
+        params = done[0] if len(done) == 1 else torch.cat([pad_slots(p, k) for p in done])
+        return params.clone()  # a normal tensor, usable in autograd as a constant
+
+    def _target(self, vols: list[list[Tensor]], disp: Tensor) -> Tensor:
+        """The target of consecutive samples from their members' volumes (M per sample)."""
         batch = [torch.cat([s[k] for s in vols]).contiguous() for k in range(len(self.members))]
         with torch.inference_mode():
-            params = self.target(batch, disp.to(batch[0].device, torch.float32))
-        return params.clone()  # a normal tensor, usable in autograd as a constant
+            return self.target(batch, disp.to(batch[0].device, torch.float32))
 
 
 def _image_pairs(left: Tensor | Sequence[Tensor], right: Tensor | Sequence[Tensor]) -> list[tuple[Tensor, Tensor]]:

@@ -150,3 +150,23 @@ def test_sequence_refusals() -> None:
         online(left, [right[0]], disp)
     with pytest.raises(ValueError, match=r"crops: expected crops when the images differ in size, got None"):
         online([left[0], left[0, :, :20]], [right[0], right[0, :, :20]], disp.expand(2, -1, -1))
+
+
+@pytest.mark.parametrize("backend", ["torch", "numba"])
+def test_target_batch_size_gives_the_same_parameters(backend: str) -> None:
+    """Building the target a few samples at a time (to hold fewer volumes) changes nothing but
+    the number of empty slots."""
+    left, right, disp = scene(h=28, w=64)
+    g = torch.Generator().manual_seed(3)
+    left = torch.cat([left, left.flip(-2), torch.rand(1, 3, 28, 64, generator=g)])
+    right = torch.cat([right, right.flip(-2), torch.rand(1, 3, 28, 64, generator=g)])
+    crops = [(6, 30, 12, 20), (3, 40, 12, 20), (10, 20, 12, 20)]
+    cd = torch.stack([disp[0, y : y + h, x : x + w] for y, x, h, w in crops])
+    target = MidasTarget(backend=backend)
+    whole = OnlineTarget(members(), num_bins=D, pad_to=1, margin=2, target=target)(left, right, cd, crops)
+    for size in (1, 2):
+        part = OnlineTarget(members(), num_bins=D, pad_to=1, margin=2, target=target, target_batch_size=size)(
+            left, right, cd, crops)
+        assert all(_same_target(part[i], whole[i]) for i in range(3)), size
+    with pytest.raises(ValueError, match="target_batch_size"):
+        OnlineTarget(members(), num_bins=D, target_batch_size=0)

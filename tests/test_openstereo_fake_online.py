@@ -116,8 +116,9 @@ def test_online_target_is_the_full_image_rule_on_the_crop(tree: Path, data: dict
                                                           windows: bool) -> None:
     """The plug-in's target equals OnlineTarget's on the un-cropped images and the crop the
     pipeline took (with windows), or on the crop itself (ONLINE_WINDOWS: false)."""
-    midas = {"ONLINE_MARGIN": 4} if windows else {"ONLINE_WINDOWS": False}
+    midas = {"ONLINE_MARGIN": 4, "ONLINE_TARGET_BATCH": 1} if windows else {"ONLINE_WINDOWS": False}
     _, batch, online = _step(data, tmp_path, midas)
+    assert online.online.target_batch_size == (1 if windows else None)  # one target call per sample
     assert (WINDOW_KEY in batch) == windows and (CLEAN_LEFT in batch) == windows  # no jitter: no copy without windows
     left, right = _full_images(data["root"], list(batch["name"]))
     crops = [(*_locate(left[i], batch["left"][i]), *CROP) for i in range(2)]

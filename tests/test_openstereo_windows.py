@@ -116,7 +116,11 @@ def test_the_crop_must_be_the_last_geometric_transform() -> None:
 
 def test_config_and_start_up_note() -> None:
     cfg = midas_config({"ONLINE_ENSEMBLE": "e.py:m"})
-    assert cfg is not None and (cfg.online_windows, cfg.online_margin) == (True, 16)
+    assert cfg is not None and (cfg.online_windows, cfg.online_margin, cfg.online_target_batch) == (True, 16, None)
+    cfg = midas_config({"ONLINE_ENSEMBLE": "e.py:m", "ONLINE_TARGET_BATCH": 2})
+    assert cfg is not None and cfg.online_target_batch == 2
+    with pytest.raises(ValueError, match=r"MIDAS.ONLINE_TARGET_BATCH"):
+        midas_config({"ONLINE_ENSEMBLE": "e.py:m", "ONLINE_TARGET_BATCH": 0})
     cfg = midas_config({"ONLINE_ENSEMBLE": "e.py:m", "online_windows": False, "ONLINE_MARGIN": 0})
     assert cfg is not None and (cfg.online_windows, cfg.online_margin) == (False, 0)
     with pytest.raises(TypeError, match=r"MIDAS.ONLINE_WINDOWS: expected true or false, got 'yes'"):

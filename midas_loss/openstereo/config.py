@@ -18,6 +18,7 @@ or, instead of ``CACHE_DIR``, targets built in the training step (docs/online.md
         ONLINE_NORMALIZE: imagenet               # imagenet | unit: the members' input
         ONLINE_WINDOWS: true                     # members on a window around the crop
         ONLINE_MARGIN: 16                        # the window's margin, pixels
+        ONLINE_TARGET_BATCH: 2                   # samples per target call (default: the batch)
 
 Without the section, training is upstream's.
 """
@@ -42,7 +43,7 @@ ESTIMATORS: tuple[str, ...] = ("dme", "soft_argmin")
 NORMALIZATIONS: tuple[str, ...] = ("imagenet", "unit")
 _KEYS = (
     "CACHE_DIR", "ONLINE_ENSEMBLE", "ONLINE_PRECISION", "ONLINE_NORMALIZE", "ONLINE_WINDOWS", "ONLINE_MARGIN",
-    "PRESET", "HEAD_WEIGHTS",
+    "ONLINE_TARGET_BATCH", "PRESET", "HEAD_WEIGHTS",
     "ESTIMATOR", "NUM_SLOTS", "SELF_TEST_SIZE",
 )
 
@@ -64,6 +65,9 @@ class MidasConfig:
             (wider to the left by D, ``online_margin`` on every side, clipped to the image;
             :class:`midas_loss.OnlineTarget`'s rule) rather than on the crop itself.
         online_margin: The window's margin in pixels.
+        online_target_batch: Samples whose member volumes are held at once before their target
+            is built (None: the whole batch; :class:`midas_loss.OnlineTarget`'s
+            ``target_batch_size``).
         preset: Valid-pixel rule of the loss, ``"paper"`` or ``"official"``.
         head_weights: Weight of each captured head (None: the upstream deep-supervision weights).
         estimator: Disparity at evaluation: ``"dme"`` (from the final volume) or
@@ -84,6 +88,7 @@ class MidasConfig:
     online_normalize: str = "imagenet"
     online_windows: bool = True
     online_margin: int = 16
+    online_target_batch: int | None = None
 
     @property
     def online(self) -> bool:
@@ -134,7 +139,7 @@ def midas_config(section: Mapping[str, Any] | None) -> MidasConfig | None:
         raise ValueError(
             f"MIDAS.CACHE_DIR: expected the target cache folder (or MIDAS.ONLINE_ENSEMBLE), got {cache!r}"
         )
-    for key in ("ONLINE_PRECISION", "ONLINE_NORMALIZE", "ONLINE_WINDOWS", "ONLINE_MARGIN"):
+    for key in ("ONLINE_PRECISION", "ONLINE_NORMALIZE", "ONLINE_WINDOWS", "ONLINE_MARGIN", "ONLINE_TARGET_BATCH"):
         if online is None and key in values:
             raise ValueError(f"MIDAS.{key}: expected only with MIDAS.ONLINE_ENSEMBLE, got it with CACHE_DIR")
     precision = str(check_choice("MIDAS.ONLINE_PRECISION", values.get("ONLINE_PRECISION", "fp32"), PRECISIONS))
@@ -143,6 +148,9 @@ def midas_config(section: Mapping[str, Any] | None) -> MidasConfig | None:
     if not isinstance(windows, bool):
         raise TypeError(f"MIDAS.ONLINE_WINDOWS: expected true or false, got {windows!r}")
     margin = int(check_number("MIDAS.ONLINE_MARGIN", values.get("ONLINE_MARGIN", 16), minimum=0, integer=True))
+    target_batch = values.get("ONLINE_TARGET_BATCH")
+    if target_batch is not None:
+        target_batch = int(check_number("MIDAS.ONLINE_TARGET_BATCH", target_batch, minimum=1, integer=True))
     preset = str(check_choice("MIDAS.PRESET", values.get("PRESET", "paper"), PRESETS))
     estimator = str(check_choice("MIDAS.ESTIMATOR", values.get("ESTIMATOR", "soft_argmin"), ESTIMATORS))
     weights = values.get("HEAD_WEIGHTS")
@@ -170,6 +178,7 @@ def midas_config(section: Mapping[str, Any] | None) -> MidasConfig | None:
         online_normalize=normalize,
         online_windows=windows,
         online_margin=margin,
+        online_target_batch=target_batch,
     )
 
 

@@ -329,6 +329,7 @@ class OnlineTargets:
         self.online = OnlineTarget(
             list(members), num_bins=max_disp, target=MidasTarget(preset=config.preset),  # type: ignore[arg-type]
             margin=config.online_margin, precision=config.online_precision,  # type: ignore[arg-type]
+            target_batch_size=config.online_target_batch,
         )
         self.scale, self.shift = input_map(transforms, config.online_normalize)
 
