@@ -14,6 +14,7 @@ from torch.utils.data import default_collate
 
 from midas_loss import MidasTarget, OnlineTarget
 from midas_loss.adapters import collate, gwcnet, online_sample, pcwnet, psmnet
+from midas_loss.adapters.online import ONLINE_OPTIONS
 from midas_loss.adapters.patching import patch_files
 from midas_loss.io.images import image_to_tensor
 
@@ -153,6 +154,23 @@ def test_bad_spec_and_other_bins_are_refused(tmp_path: Path) -> None:
     cached.remove()
 
 
+def test_online_options_reach_online_target(tmp_path: Path) -> None:
+    net, module = load(tmp_path / "student", "gwcnet")
+    spec = _spec(tmp_path, "gwcnet")
+    flags = {"midas_online_margin": 4, "midas_online_precision": "bf16", "midas_online_target_batch": 1}
+    adapter = gwcnet.setup(net, _args("gwcnet", tmp_path, midas_online=spec, **flags), module=module)
+    online = adapter.online
+    assert online is not None and (online.margin, online.precision, online.target_batch_size) == (4, "bf16", 1)
+    adapter.remove()
+    plain = gwcnet.setup(net, _args("gwcnet", tmp_path, midas_online=spec), module=module)
+    assert plain.online is not None and (plain.online.margin, plain.online.target_batch_size) == (16, None)
+    plain.remove()
+    with pytest.raises(ValueError, match=r"--midas-online-target-batch: expected"):
+        gwcnet.setup(net, _args("gwcnet", tmp_path, midas_online=spec, midas_online_target_batch=0), module=module)
+    with pytest.raises(ValueError, match=r"--midas-online-margin: only --midas-online uses it, got it without"):
+        gwcnet.check_args(_args("gwcnet", tmp_path, midas_cache="c", midas_online_margin=8))
+
+
 def test_online_sample() -> None:
     left = np.zeros((6, 9, 3), np.uint8)
     s = online_sample(left, left + 1, (1, 2, 4, 5))
@@ -170,5 +188,8 @@ def test_shipped_patches_build_online_targets_before_the_forward(name: str) -> N
     (patch,) = patch_files(name)
     text = patch.read_bytes().decode().replace("\r\n", "\n")
     assert "+parser.add_argument('--midas-online', default=None, metavar='ENSEMBLE_SPEC'" in text
+    for flag in ONLINE_OPTIONS:  # every option the adapter reads, default None (not given)
+        line = next((x for x in text.splitlines() if x.startswith(f"+parser.add_argument('{flag}', ")), "")
+        assert "default=None" in line, flag
     assert "setup(model, args, error=parser.error)" in text
     assert "online_sample(" in text and "midas.target(" in text

@@ -25,12 +25,14 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from ..core.checks import check_choice, check_number
 from ..io.images import IMAGENET_MEAN, IMAGENET_STD
 from ..offline.ensemble import load_ensemble
+from ..offline.inference import PRECISIONS
 from ..online import OnlineTarget
 from ..target import MidasTarget
 
-__all__ = ["ONLINE_KEYS", "build_online", "online_sample", "online_target"]
+__all__ = ["ONLINE_KEYS", "ONLINE_OPTIONS", "build_online", "online_options", "online_sample", "online_target"]
 
 #: The entries of :func:`online_sample` (collated by ``default_collate`` into a batch).
 ONLINE_KEYS: tuple[str, ...] = ("left", "right", "crop")
@@ -65,6 +67,36 @@ def online_sample(left: Any, right: Any, window: tuple[int, int, int, int]) -> d
     if y0 < 0 or x0 < 0 or h < 1 or w < 1 or y0 + h > height or x0 + w > width:
         raise ValueError(f"window: expected a crop inside the {height}x{width} image, got {tuple(window)}")
     return {"left": lft, "right": rgt, "crop": torch.tensor([y0, x0, h, w], dtype=torch.int64)}
+
+
+#: The options of ``--midas-online`` in the patched ``main.py``: flag -> (the parsed
+#: argument's name, :class:`~midas_loss.OnlineTarget`'s keyword); None (not given) leaves
+#: ``OnlineTarget``'s default.
+ONLINE_OPTIONS: dict[str, tuple[str, str]] = {
+    "--midas-online-margin": ("midas_online_margin", "margin"),
+    "--midas-online-precision": ("midas_online_precision", "precision"),
+    "--midas-online-target-batch": ("midas_online_target_batch", "target_batch_size"),
+}
+
+
+def online_options(args: Any) -> dict[str, Any]:
+    """:class:`~midas_loss.OnlineTarget`'s keywords from the parsed ``--midas-online-*`` flags
+    that were given.
+
+    Raises:
+        ValueError: A value out of range, naming the flag.
+    """
+    out: dict[str, Any] = {}
+    for flag, (name, keyword) in ONLINE_OPTIONS.items():
+        value = getattr(args, name, None)
+        if value is None:
+            continue
+        if keyword == "precision":
+            out[keyword] = check_choice(flag, value, PRECISIONS)
+        else:
+            out[keyword] = int(check_number(flag, value, minimum=1 if keyword == "target_batch_size" else 0,
+                                            integer=True))
+    return out
 
 
 def build_online(spec: str, *, maxdisp: int, preset: str = "paper", **kwargs: Any) -> OnlineTarget:

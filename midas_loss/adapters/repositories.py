@@ -23,7 +23,7 @@ from .capture import VolumeCapture, capture_volumes
 from .compat import Undo, no_cuda, warp_with
 from .heads import GWCNET_LAYOUT, PCWNET_LAYOUT, PSMNET_LAYOUT, HeadLayout
 from .member import MemberCompat, UpstreamMember
-from .online import build_online
+from .online import build_online, online_options
 from .startup import ErrorHandler, argument_problems, check_run_cache, report_error
 from .training import TrainingAdapter
 from .upstream import import_upstream, load_weights, resolve_module, upstream_path
@@ -34,6 +34,9 @@ _COMMON_FLAGS = (
     "--loss {smoothl1,midas,laplacian}  training loss (default smoothl1 = upstream, unchanged)",
     "--midas-cache DIR                  cached targets of `midas-loss generate --root DATAPATH --out DIR`",
     "--midas-online ENSEMBLE_SPEC       build the targets in the training step (file.py:fn, as generate --ensemble)",
+    "--midas-online-margin PX           the members' window around each crop (default 16)",
+    "--midas-online-precision {fp32,bf16,fp16}  the members' autocast (default fp32)",
+    "--midas-online-target-batch N      samples per target call (default: the batch)",
     "--preset {paper,official}          valid-pixel rule of --loss midas (default paper); must match the cache",
     "--midas-logits                     use the captured logits (log_softmax) in the loss",
     "--estimator {soft_argmin,dme}      disparity estimator at evaluation (default soft_argmin)",
@@ -194,7 +197,11 @@ class Repository:
         online = None
         if spec:
             try:
-                online = build_online(spec, maxdisp=int(args.maxdisp), preset=preset)
+                options = online_options(args)
+            except ValueError as e:
+                report_error(str(e), error)
+            try:
+                online = build_online(spec, maxdisp=int(args.maxdisp), preset=preset, **options)
             except (ValueError, TypeError) as e:
                 report_error(f"--midas-online: {e}", error)
         return TrainingAdapter(

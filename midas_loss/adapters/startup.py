@@ -18,6 +18,7 @@ from collections.abc import Callable, Sequence
 from typing import NoReturn
 
 from .cachecheck import CacheReport, check_cache
+from .online import ONLINE_OPTIONS
 
 __all__ = ["ErrorHandler", "argument_problems", "check_run_cache", "report_error"]
 
@@ -66,6 +67,9 @@ def argument_problems(
             f"--midas-online: cached and online targets exclude each other; expected --midas-cache DIR "
             f"or --midas-online ENSEMBLE_SPEC, got --midas-cache {args.midas_cache} --midas-online {online}"
         )
+    for flag, (name, _) in ONLINE_OPTIONS.items():
+        if getattr(args, name, None) is not None and not online:
+            out.append(f"{flag}: only --midas-online uses it, got it without --midas-online")
     if loss != "midas":
         for flag, given in (("--midas-cache", args.midas_cache), ("--midas-online", online), ("--preset", args.preset)):
             if given is not None:
