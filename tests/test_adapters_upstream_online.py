@@ -5,7 +5,9 @@ tests/test_adapters_upstream.py.
 The patched SceneFlow dataset yields the uncropped images and the crop's window; the repository's
 own training step builds the target with two block-matching members and one randomly initialised
 upstream member of the same repository (imported in isolation: its volumes never reach the
-student's capture), then trains on it: finite losses that decrease on a fixed batch.
+student's capture), then trains on it: finite losses that decrease on a fixed batch. The
+``--midas-online-*`` options go through the patched argument parser (margin 8, one sample per
+target call).
 """
 
 from __future__ import annotations
@@ -61,7 +63,7 @@ def test_online_training_step(name: str, env: str, tmp_path: Path) -> None:
     _write_stubs(tmp_path / "stubs")
     _apply(name, repo)
     flags = [*_flags(name, data, tmp_path), "--cpu", "--loss", "midas", "--midas-online",
-             _ensemble(tmp_path, name, src)]
+             _ensemble(tmp_path, name, src), "--midas-online-margin", "8", "--midas-online-target-batch", "1"]
     _run(tmp_path, repo, "batch", flags, batch="online_batch.pt")
     batch = torch.load(tmp_path / "online_batch.pt", weights_only=False)
     if isinstance(batch, dict):
