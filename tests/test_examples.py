@@ -76,6 +76,16 @@ def test_quickstart_runs(tmp_path: Path) -> None:
     assert err_dme < 0.5 and err_dme < 0.25 * err_soft
 
 
+def test_online_training_runs(tmp_path: Path) -> None:
+    out = run_example([str(EXAMPLES / "online_training.py"), "--members", "2", "--member-steps", "1",
+                       "--steps", "2", "--batch", "2", "--eval", "1"], tmp_path)
+    lines = out.splitlines()
+    assert lines[0].startswith("2 members pre-trained with LaplacianCE")
+    for line, what in zip(lines[1:3], ("online MIDAS targets", "LaplacianCE on the label"), strict=True):
+        assert line.startswith(f"student with {what}: 2 steps in ")
+        assert 0.0 <= float(line.split("held-out EPE (DME) ")[1].split()[0]) < 32.0
+
+
 def test_plot_target_runs(tmp_path: Path) -> None:
     pytest.importorskip("matplotlib")
     pytest.importorskip("skimage")
