@@ -170,3 +170,18 @@ def test_target_batch_size_gives_the_same_parameters(backend: str) -> None:
         assert all(_same_target(part[i], whole[i]) for i in range(3)), size
     with pytest.raises(ValueError, match="target_batch_size"):
         OnlineTarget(members(), num_bins=D, target_batch_size=0)
+
+
+@pytest.mark.parametrize(("precision", "dtype"), [("fp32", None), ("bf16", torch.bfloat16), ("fp16", torch.float16)])
+def test_members_run_under_the_precisions_autocast(precision: str, dtype: torch.dtype | None) -> None:
+    seen: list[tuple[bool, torch.dtype]] = []
+
+    class Recording(ShiftMember):
+        def forward(self, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
+            seen.append((torch.is_autocast_enabled("cpu"), torch.get_autocast_dtype("cpu")))
+            return super().forward(left, right)
+
+    left, right, disp = scene()
+    params = OnlineTarget([Recording()], num_bins=D, pad_to=1, precision=precision)(left, right, disp)  # type: ignore[arg-type]
+    assert seen == [(dtype is not None, seen[0][1])] and (dtype is None or seen[0][1] == dtype)
+    assert params.dtype == torch.float32 and torch.isfinite(params).all()
