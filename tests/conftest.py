@@ -90,9 +90,8 @@ def pytest_sessionstart(session: object) -> None:
     # The workers share the cores: as many torch threads each as leaves none oversubscribed
     # (tests that depend on a thread count set it themselves).
     torch.set_num_threads(max(1, (os.cpu_count() or 1) // count))
-    from midas_loss.kernels.runtime import HAVE_NUMBA, numba_module
-
     from midas_loss.core.schedule import device_schedule
+    from midas_loss.kernels.runtime import HAVE_NUMBA, numba_module
 
     # Under MIDAS_SCHEDULE=device nothing runs the compiled kernels (an explicit numba raises).
     if HAVE_NUMBA and numba_module() is not None and not device_schedule(torch.device("cpu")):
