@@ -42,6 +42,7 @@ import torch
 from torch import Tensor
 
 from ..core.checks import check_choice, check_number
+from .npyheader import read_npy_header
 
 __all__ = [
     "CACHE_SUFFIX",
@@ -163,13 +164,7 @@ def _open(path: str) -> zipfile.ZipFile:
 
 def _read_header(f: Any, path: str, member: str) -> tuple[tuple[int, ...], bool, np.dtype]:
     try:
-        version = np.lib.format.read_magic(f)
-        if version == (1, 0):
-            shape, fortran, dtype = np.lib.format.read_array_header_1_0(f)
-        elif version == (2, 0):
-            shape, fortran, dtype = np.lib.format.read_array_header_2_0(f)
-        else:
-            raise ValueError(f"unsupported .npy version {version}")
+        shape, fortran, dtype = read_npy_header(f)  # no ast for numpy's own headers (thread-safe)
     except (ValueError, EOFError, zipfile.BadZipFile, zlib.error, OSError) as e:
         raise CacheFileError(f"{path}: member {member!r} has no valid .npy header ({e})") from e
     return tuple(shape), bool(fortran), np.dtype(dtype)

@@ -34,11 +34,14 @@ from .online import CleanTwin, check_online_transforms
 
 __all__ = [
     "ALIGNED_TRANSFORMS",
+    "CACHE_DATASET",
     "OPENSTEREO_NAMES",
     "REFUSED_TRANSFORMS",
     "cache_file_for",
     "check_cache",
+    "check_datasets",
     "check_transforms",
+    "online_dataset",
     "pad_collate",
     "target_dataset",
 ]
@@ -154,10 +157,58 @@ class _WithGrid:
         return self.inner(sample)
 
 
+#: The data set whose cached targets the plug-in reads (the cache mirrors its split files).
+CACHE_DATASET = "SceneFlowDataset"
+
+
+def check_datasets(names: Sequence[str], config: MidasConfig) -> None:
+    """Refuse training data sets that cannot get the targets ``config`` asks for: with a
+    cache, only :data:`CACHE_DATASET` reads them; online targets work with any data set.
+
+    Raises:
+        ValueError: Naming the data sets and the way out.
+    """
+    other = sorted({n for n in names if n != CACHE_DATASET})
+    if not config.online and other:
+        raise ValueError(
+            f"MIDAS.CACHE_DIR: expected DATA_CONFIG.DATA_INFOS of {CACHE_DATASET} only (the data set "
+            f"whose cached targets the plug-in reads), got {other}; build the targets in the training "
+            "step with MIDAS.ONLINE_ENSEMBLE instead"
+        )
+
+
+def online_dataset(base: type, config: MidasConfig, num_bins: int) -> type:
+    """A subclass of any OpenStereo data set for ``MIDAS.ONLINE_ENSEMBLE``: in training, its
+    transforms keep the members' un-jittered images, on a window around the crop
+    (:class:`~midas_loss.openstereo.online.CleanTwin`); no target is read.
+
+    Args:
+        base: OpenStereo's class (``stereo.datasets.__all__[DATASET]``).
+        config: The ``MIDAS:`` section.
+        num_bins: ``MODEL.MAX_DISP`` (the window's extra width on the left).
+
+    Returns:
+        The class, to register under the same name.
+    """
+
+    class MidasOnlineDataset(base):  # type: ignore[misc, valid-type]
+        midas = config
+
+        def __init__(self, data_info: Any, data_cfg: Any, mode: str) -> None:
+            super().__init__(data_info, data_cfg, mode)
+            if mode == "training" and self.transform is not None:
+                check_online_transforms([type(t).__name__ for t in getattr(self.transform, "transforms", [])],
+                                        config.online_windows)
+                window = (num_bins, config.online_margin) if config.online_windows else None
+                self.transform = CleanTwin(self.transform, window)  # targets are built in the training step
+
+    MidasOnlineDataset.__name__ = MidasOnlineDataset.__qualname__ = base.__name__
+    return MidasOnlineDataset
+
+
 def target_dataset(base: type, config: MidasConfig, num_bins: int) -> type:
     """A subclass of OpenStereo's ``SceneFlowDataset`` that also yields the cached targets
-    (with ``MIDAS.ONLINE_ENSEMBLE``: no target, the un-jittered images when the pipeline
-    jitters, see :mod:`midas_loss.openstereo.online`).
+    (``MIDAS.CACHE_DIR``; online targets use :func:`online_dataset`).
 
     Args:
         base: OpenStereo's class (``stereo.datasets.__all__["SceneFlowDataset"]``).
@@ -173,12 +224,7 @@ def target_dataset(base: type, config: MidasConfig, num_bins: int) -> type:
 
         def __init__(self, data_info: Any, data_cfg: Any, mode: str) -> None:
             super().__init__(data_info, data_cfg, mode)
-            self.midas_targets = mode == "training" and self.transform is not None and not config.online
-            if mode == "training" and self.transform is not None and config.online:
-                check_online_transforms([type(t).__name__ for t in getattr(self.transform, "transforms", [])],
-                                        config.online_windows)
-                window = (num_bins, config.online_margin) if config.online_windows else None
-                self.transform = CleanTwin(self.transform, window)  # targets are built in the training step
+            self.midas_targets = mode == "training" and self.transform is not None
             if self.midas_targets:
                 check_transforms([type(t).__name__ for t in getattr(self.transform, "transforms", [])])
                 self.transform = _WithGrid(self.transform)

@@ -29,7 +29,13 @@ from torch import nn
 
 from .capture import attach, self_test
 from .config import MidasConfig
-from .data import pad_collate, target_dataset
+from .data import (
+    CACHE_DATASET,
+    check_datasets,
+    online_dataset,
+    pad_collate,
+    target_dataset,
+)
 from .loss import MidasLoss
 from .models import ModelSpec, model_spec
 from .online import OnlineTargets, check_online_transforms, load_members
@@ -148,13 +154,18 @@ def register(cfgs: Mapping[str, Any], midas: MidasConfig | None, *, cpu: bool = 
 
     Raises:
         ValueError: ``MIDAS:`` with an unsupported model, DME for a model whose final
-            disparity has no volume, weights of the wrong length, or (online targets) a
-            transform the plug-in does not know.
+            disparity has no volume, weights of the wrong length, (online targets) a
+            transform the plug-in does not know, or (a cache) a data set other than
+            SceneFlow's.
     """
     modeling = sys.modules["stereo.modeling"]
     datasets = sys.modules["stereo.datasets"]
     name = str(cfgs["MODEL"]["NAME"])
     spec = model_spec(name) if midas is not None else None
+    infos = cfgs["DATA_CONFIG"].get("DATA_INFOS") or []
+    dataset_names = list(dict.fromkeys(str(info["DATASET"]) for info in infos))
+    if midas is not None:
+        check_datasets(dataset_names, midas)
     if spec is not None and midas is not None:
         if midas.estimator == "dme" and not spec.member:
             raise ValueError(
@@ -184,10 +195,16 @@ def register(cfgs: Mapping[str, Any], midas: MidasConfig | None, *, cpu: bool = 
             done.append(f"stereo.modeling:{key}")
     if midas is not None:
         max_disp = int(cfgs["MODEL"]["MAX_DISP"])
-        base = datasets.__all__["SceneFlowDataset"]
-        if getattr(base, "midas", None) is None:
-            datasets.__all__["SceneFlowDataset"] = target_dataset(base, midas, max_disp)
-            done.append("stereo.datasets:SceneFlowDataset")
+        for key in dataset_names if midas.online else [CACHE_DATASET]:
+            if key not in datasets.__all__:
+                raise ValueError(
+                    f"DATA_CONFIG.DATA_INFOS: expected data sets among {sorted(datasets.__all__)}, got {key!r}"
+                )
+            base = datasets.__all__[key]
+            if getattr(base, "midas", None) is None:
+                wrap = online_dataset if midas.online else target_dataset
+                datasets.__all__[key] = wrap(base, midas, max_disp)
+                done.append(f"stereo.datasets:{key}")
         if getattr(datasets.custom_collate, "__wrapped__", None) is None:
             datasets.custom_collate = pad_collate(datasets.custom_collate)
             done.append("stereo.datasets:custom_collate")
