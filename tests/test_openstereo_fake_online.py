@@ -36,15 +36,17 @@ def tree() -> Iterator[Path]:
     yield from T.fake_tree()
 
 
-def _step(data: dict[str, Path], tmp: Path, midas: dict[str, Any], *, jitter: bool = False) -> tuple[Any, dict, Any]:
+def _step(data: dict[str, Path], tmp: Path, midas: dict[str, Any], *, jitter: bool = False,
+          dataset: str = "SceneFlowDataset") -> tuple[Any, dict, Any]:
     """One training step of PSMNet with online targets: (trainer, batch, loss)."""
     spec = T.fake_ensemble(data, tmp, D)
     cfg = T.write_config(tmp / "online.yaml", "PSMNet", data["root"], max_disp=D, crop=CROP,
                          midas={"ONLINE_ENSEMBLE": spec, **midas})
+    c = yaml.safe_load(cfg.read_text())
     if jitter:  # upstream's order: photometric and geometric transforms on the full image, then the crop
-        c = yaml.safe_load(cfg.read_text())
         c["DATA_CONFIG"]["DATA_TRANSFORM"]["TRAINING"][:0] = JITTER
-        cfg.write_text(yaml.safe_dump(c))
+    c["DATA_CONFIG"]["DATA_INFOS"][0]["DATASET"] = dataset
+    cfg.write_text(yaml.safe_dump(c))
     prepare(str(T.FAKE_TREE), str(cfg), force=True, cpu=True, data_paths={"SceneFlowDataset": str(data["root"])})
     trainer, cfgs = T.build_trainer(cfg, data["root"])
     assert set(trainer.model.state_dict()) == set(type(trainer.model)(cfgs.MODEL).state_dict())  # members not in it
@@ -111,13 +113,15 @@ def _locate(full: torch.Tensor, crop: torch.Tensor) -> tuple[int, int]:
     return hits[0]
 
 
-@pytest.mark.parametrize("windows", [True, False])
+@pytest.mark.parametrize(("windows", "dataset"), [(True, "SceneFlowDataset"), (False, "SceneFlowDataset"),
+                                                 (True, "KittiDataset")])
 def test_online_target_is_the_full_image_rule_on_the_crop(tree: Path, data: dict[str, Path], tmp_path: Path,
-                                                          windows: bool) -> None:
+                                                          windows: bool, dataset: str) -> None:
     """The plug-in's target equals OnlineTarget's on the un-cropped images and the crop the
-    pipeline took (with windows), or on the crop itself (ONLINE_WINDOWS: false)."""
+    pipeline took (with windows), or on the crop itself (ONLINE_WINDOWS: false), for
+    SceneFlow and for another data set (online targets need no cache)."""
     midas = {"ONLINE_MARGIN": 4, "ONLINE_TARGET_BATCH": 1} if windows else {"ONLINE_WINDOWS": False}
-    _, batch, online = _step(data, tmp_path, midas)
+    _, batch, online = _step(data, tmp_path, midas, dataset=dataset)
     assert online.online.target_batch_size == (1 if windows else None)  # one target call per sample
     assert (WINDOW_KEY in batch) == windows and (CLEAN_LEFT in batch) == windows  # no jitter: no copy without windows
     left, right = _full_images(data["root"], list(batch["name"]))
@@ -159,6 +163,15 @@ def test_online_refusals(tree: Path, data: dict[str, Path], tmp_path: Path) -> N
     T.use_tree(T.FAKE_TREE)
     with pytest.raises(ValueError, match=r"MIDAS: expected one of CACHE_DIR .* and ONLINE_ENSEMBLE .*got both"):
         T.fake_trainer(data, "GwcNet", {"ONLINE_ENSEMBLE": spec, "CACHE_DIR": str(data["cache"])}, max_disp=D)
+    T.use_tree(T.FAKE_TREE)
+    cfg = T.write_config(tmp_path / "kitti.yaml", "GwcNet", data["root"], max_disp=D,
+                         midas={"CACHE_DIR": str(data["cache"])})
+    c = yaml.safe_load(cfg.read_text())
+    c["DATA_CONFIG"]["DATA_INFOS"][0]["DATASET"] = "KittiDataset"
+    cfg.write_text(yaml.safe_dump(c))
+    with pytest.raises(ValueError, match=r"MIDAS.CACHE_DIR: expected DATA_CONFIG.DATA_INFOS of SceneFlowDataset "
+                                         r"only .* got \['KittiDataset'\]; build the targets .* MIDAS.ONLINE_ENSEMBLE"):
+        prepare(str(T.FAKE_TREE), str(cfg), force=True, cpu=True)
     T.use_tree(T.FAKE_TREE)
     flip_after = [{"NAME": "RandomFlip", "PROB": 0.5}]  # after the crop: the window cannot follow
     with pytest.raises(ValueError, match=r"MIDAS.ONLINE_WINDOWS: expected the crop .* got RandomFlip after "

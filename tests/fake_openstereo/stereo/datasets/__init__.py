@@ -7,7 +7,12 @@ from torch.utils.data.distributed import DistributedSampler
 from .dataset_template import custom_collate
 from .sceneflow_dataset import SceneFlowDataset
 
-__all__ = {"SceneFlowDataset": SceneFlowDataset}
+
+class KittiDataset(SceneFlowDataset):
+    """Stands for upstream's other data sets: another class, read the same way here."""
+
+
+__all__ = {"SceneFlowDataset": SceneFlowDataset, "KittiDataset": KittiDataset}
 
 
 def build_dataloader(data_cfg, batch_size, is_dist, workers, mode):
