@@ -292,3 +292,46 @@ def test_windows_follow_upstreams_crop(tree: Path) -> None:
     out = CleanTwin(st.Compose([st.RightBottomCrop(EasyDict({"SIZE": [8, 12]})), st.TransposeImage(EasyDict())]),
                     (6, 3))(T.coded_sample((20, 40)))
     assert out[WINDOW_KEY].tolist() == [11, 21, 3, 9]  # rows 9..20, columns 19..40 of the image
+
+
+def test_one_step_with_online_targets_on_kitti(tree: Path, tmp_path: Path) -> None:
+    """Online targets need no cache, so other data sets train too: upstream's KittiDataset
+    (uint16 PNG disparities, sparse; images of two sizes) with GwcNet and two GwcNet members on
+    windows around the crops, after StereoColorJitter."""
+    import numpy as np
+    from PIL import Image
+
+    from midas_loss.openstereo.online import CLEAN_LEFT, WINDOW_KEY
+
+    root = tmp_path / "kitti"
+    rng = np.random.default_rng(0)
+    lines = []
+    for i, (h, w) in enumerate([(72, 136), (76, 140)]):
+        sub = root / f"{i:02d}"
+        sub.mkdir(parents=True)
+        wide = rng.integers(0, 256, (h, w + 8, 3), dtype=np.uint8)
+        disp = np.where(rng.random((h, w)) < 0.7, 3.0 + 2.0 * rng.random((h, w)), 0.0)  # sparse, as KITTI's
+        Image.fromarray(wide[:, 8:]).save(sub / "left.png")
+        Image.fromarray(wide[:, 5 : 5 + w]).save(sub / "right.png")
+        Image.fromarray((disp * 256).astype(np.uint16)).save(sub / "disp.png")
+        lines.append(f"{i:02d}/left.png {i:02d}/right.png {i:02d}/disp.png")
+    (root / T.SPLIT).write_text("\n".join(lines) + "\n")
+    ens = _online_ensemble(tree, tmp_path)
+    cfg = _config(tree, tmp_path, "GwcNet", root, {"ONLINE_ENSEMBLE": f"{ens}:members"})
+    data = yaml.safe_load(cfg.read_text())
+    data["DATA_CONFIG"]["DATA_INFOS"][0].update(DATASET="KittiDataset", RETURN_RIGHT_DISP=False)
+    data["DATA_CONFIG"]["DATA_TRANSFORM"]["TRAINING"][:0] = [
+        {"NAME": "StereoColorJitter", "BRIGHTNESS": [0.6, 1.4], "CONTRAST": [0.6, 1.4], "SATURATION": [0, 1.4],
+         "HUE": 0.5, "ASYMMETRIC_PROB": 0.2},
+    ]
+    cfg.write_text(yaml.safe_dump(data))
+    trainer = _trainer(tree, cfg, root)
+    online = trainer.model.get_loss.online
+    batch, loss = _step(trainer)
+    assert TARGET_KEY not in batch and torch.isfinite(loss) and float(loss) > 0
+    b, _, h, w = batch["left"].shape
+    assert batch[CLEAN_LEFT].shape == (b, 3, h + 32, w + CASES["GwcNet"][3] + 32)
+    sizes = {(int(r[0]), int(r[1])) for r in batch[WINDOW_KEY]}
+    assert all(vh <= 76 and vw <= 140 for vh, vw in sizes)  # each window inside its own image
+    target = online(batch)
+    assert target.shape[0] == b and target.shape[2:] == (3, h, w) and torch.isfinite(target).all()
