@@ -82,46 +82,6 @@ def test_input_map_undoes_the_configs_normalisation() -> None:
                                        atol=1e-5, rtol=0, msg=f"{what}, {normalize}")
 
 
-def test_clean_twin_replays_the_geometry_without_the_jitter() -> None:
-    import random
-
-    from midas_loss.openstereo.online import CLEAN_LEFT, CLEAN_RIGHT, CleanTwin
-
-    class StereoColorJitter:
-        def __call__(self, s: dict) -> dict:
-            f = np.random.uniform(0.5, 0.8)  # noqa: NPY002
-            return {**s, "left": s["left"] * f, "right": s["right"] * f}
-
-    class RandomCrop:
-        def __call__(self, s: dict) -> dict:
-            y, x = random.randint(0, 6), int(np.random.randint(0, 10))  # noqa: NPY002
-            return {k: v[y : y + 4, x : x + 6] for k, v in s.items()}
-
-    class RandomFlip:  # named keys only
-        def __call__(self, s: dict) -> dict:
-            return {**s, **{k: s[k][::-1] for k in ("left", "right", "disp")}} if np.random.rand() < 0.5 else s  # noqa: NPY002
-
-    class Compose:
-        def __init__(self, transforms: list) -> None:
-            self.transforms = transforms
-
-        def __call__(self, s: dict) -> dict:
-            for t in self.transforms:
-                s = t(s)
-            return s
-
-    img = np.arange(10 * 16 * 3, dtype=np.float32).reshape(10, 16, 3) + 1
-    twin = CleanTwin(Compose([StereoColorJitter(), RandomFlip(), RandomCrop()]))
-    np.random.seed(0)  # noqa: NPY002
-    for _ in range(6):
-        out = twin({"left": img.copy(), "right": img.copy() + 1, "disp": img[..., 0].copy()})
-        ratio = out["left"] / out[CLEAN_LEFT]
-        assert np.allclose(ratio, ratio.flat[0]) and 0.5 <= ratio.flat[0] <= 0.8
-        assert np.array_equal(out[CLEAN_RIGHT], out[CLEAN_LEFT] + 1) and out["disp"].shape == (4, 6)
-    plain = CleanTwin(Compose([RandomCrop()]))
-    assert CLEAN_LEFT not in plain({"left": img, "right": img, "disp": img[..., 0]})
-
-
 def test_transforms_that_move_pixels_without_the_target_are_refused() -> None:
     check_transforms(["RandomCrop", "TransposeImage", "ToTensor", "NormalizeImage", "StereoColorJitter"])
     with pytest.raises(ValueError, match=r"RandomFlip \(flips the images and the disparity only\)"):

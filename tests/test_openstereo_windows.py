@@ -50,6 +50,11 @@ class RandomCrop:
         return {k: v[(y2 if k == "right" else y1) : (y2 if k == "right" else y1) + ch, x1 : x1 + cw] for k, v in s.items()}
 
 
+class RandomFlip:  # named keys only
+    def __call__(self, s: dict) -> dict:
+        return {**s, **{k: s[k][::-1] for k in ("left", "right", "disp")}} if np.random.rand() < 0.5 else s  # noqa: NPY002
+
+
 class TransposeImage:
     def __call__(self, s: dict) -> dict:
         return {**s, "left": s["left"].transpose(2, 0, 1), "right": s["right"].transpose(2, 0, 1)}
@@ -67,6 +72,21 @@ class Compose:
 
 def _sample() -> dict:
     return T.coded_sample((H, W))
+
+
+def test_clean_twin_replays_the_geometry_without_the_jitter() -> None:
+    """Without windows: the members' copy is flipped and cropped like the sample, not jittered."""
+    img = np.arange(10 * 16 * 3, dtype=np.float32).reshape(10, 16, 3) + 1
+    crop = RandomCrop(size=(4, 6), y_jitter=False)
+    twin = CleanTwin(Compose([StereoColorJitter(), RandomFlip(), crop]))
+    np.random.seed(0)  # noqa: NPY002
+    for _ in range(6):
+        out = twin({"left": img.copy(), "right": img.copy() + 1, "disp": img[..., 0].copy()})
+        ratio = out["left"] / out[CLEAN_LEFT]
+        assert np.allclose(ratio, ratio.flat[0]) and 0.5 <= ratio.flat[0] <= 0.8
+        assert np.array_equal(out[CLEAN_RIGHT], out[CLEAN_LEFT] + 1) and out["disp"].shape == (4, 6)
+    plain = CleanTwin(Compose([crop]))
+    assert CLEAN_LEFT not in plain({"left": img, "right": img, "disp": img[..., 0]})
 
 
 @pytest.mark.parametrize("jitter", [True, False])

@@ -75,6 +75,8 @@ CLEAN_LEFT, CLEAN_RIGHT = "midas_clean_left", "midas_clean_right"
 WINDOW_KEY = "midas_window"
 #: Crops the members' window can be cut around (they cut every key, so a grid locates them).
 WINDOW_CROPS: frozenset[str] = frozenset({"RandomCrop", "RightBottomCrop"})
+#: Every transform that crops (``CropOrPad`` may pad instead, so no window follows it).
+_CROPS: frozenset[str] = WINDOW_CROPS | {"CropOrPad"}
 #: Transforms that change the images' values only; the members skip them.
 PHOTOMETRIC_TRANSFORMS: frozenset[str] = frozenset({"StereoColorJitter", "RandomErase"})
 #: Layout and scaling of the images (undone for the members by :func:`input_map`).
@@ -114,7 +116,7 @@ def online_note(names: Sequence[str], spec: str, margin: int | None) -> str:
         f"members see un-jittered copies (before {', '.join(jitter)})" if jitter
         else "members see the student's images"
     )
-    crops = any(n in WINDOW_CROPS or n == "CropOrPad" for n in names)
+    crops = any(n in _CROPS for n in names)
     crop = window_crop(names) if margin is not None else None
     if crop is not None:
         where = f"on a window around the {names[crop]} (D more on the left, {margin} px margin, clipped to the image)"
@@ -157,7 +159,7 @@ def window_crop(names: Sequence[str]) -> int | None:
             (``CropOrPad``): the window could not follow it.
     """
     geometric = [i for i, n in enumerate(names) if n in GEOMETRIC_TRANSFORMS]
-    crops = [i for i in geometric if names[i] in WINDOW_CROPS | {"CropOrPad"}]
+    crops = [i for i in geometric if names[i] in _CROPS]
     if not crops:
         return None
     last = crops[-1]
