@@ -89,8 +89,15 @@ def tiny(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, str]:
 
 def _child_pids(pid: int) -> set[int]:
     pids: set[int] = set()
-    for task in Path(f"/proc/{pid}/task").iterdir():
-        text = (task / "children").read_text() if (task / "children").exists() else ""
+    try:
+        tasks = list(Path(f"/proc/{pid}/task").iterdir())
+    except FileNotFoundError:  # the process ended since it was listed
+        return pids
+    for task in tasks:
+        try:
+            text = (task / "children").read_text()
+        except (FileNotFoundError, ProcessLookupError):  # the thread ended since the listing
+            continue
         pids.update(int(p) for p in text.split())
     return pids
 
