@@ -1,10 +1,16 @@
 """midas-loss: MIDAS ground-truth distributions for stereo matching in PyTorch.
 
 Build targets from an ensemble (:class:`MidasTarget`), train with :class:`MixtureLaplacianCE`,
-estimate disparity with :class:`DME`.
+estimate disparity with :class:`DME`. The paper's baselines are members of the same target
+family (:mod:`midas_loss.family`): :class:`ADLTarget`, :class:`DistillationTarget` (trained with
+:class:`DistributionCE`).
 """
 
 from ._version import __version__
+from .adl import ADLTarget, adl_target
+from .distillation import DISTILLATION_METHODS, DistillationTarget, distillation_target
+from .distribution_ce import DistributionCE, distribution_ce
+from .family import TARGET_NAMES, build_target, loss_for_target, target_kind, uses_members
 from .clustering import cluster_modes
 from .estimators import (
     DME,
@@ -46,9 +52,13 @@ from .presets import PRESETS, Preset, official_label_correction
 from .target import DEFAULT_MAX_MODES, MidasTarget, midas_target
 
 __all__ = [
+    "ADLTarget",
     "D1",
     "DEFAULT_MAX_MODES",
+    "DISTILLATION_METHODS",
     "DME",
+    "DistillationTarget",
+    "DistributionCE",
     "EPE",
     "GWCNET_WEIGHTS",
     "PCWNET_WEIGHTS",
@@ -67,12 +77,17 @@ __all__ = [
     "SoftArgmin",
     "StereoMetrics",
     "StereoTargetDataset",
+    "TARGET_NAMES",
     "__version__",
+    "adl_target",
     "argmax_disparity",
     "bad_pixel_rate",
+    "build_target",
     "cluster_modes",
     "count_modes",
     "d1",
+    "distillation_target",
+    "distribution_ce",
     "dme",
     "downsample_target",
     "epe",
@@ -81,6 +96,7 @@ __all__ = [
     "laplacian_ce",
     "laplacian_log_normalizer",
     "load_target",
+    "loss_for_target",
     "midas_target",
     "mixture_laplacian_ce",
     "official_label_correction",
@@ -89,4 +105,6 @@ __all__ = [
     "save_target",
     "scale_target",
     "soft_argmin",
+    "target_kind",
+    "uses_members",
 ]

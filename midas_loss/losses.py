@@ -51,6 +51,7 @@ import torch
 from torch import Tensor, nn
 
 from .core.checks import (
+    check_bool,
     check_choice,
     check_disparity,
     check_mask,
@@ -64,7 +65,7 @@ from .core.dtypes import compute_dtype
 from .core.masks import valid_disparity
 from .kernels.mixture_ce import mixture_ce
 from .kernels.render import mixture_coefficients
-from .mixture import MIN_SCALE, default_chunk_elements
+from .mixture import AT_MOST_ONE, MIN_SCALE, default_chunk_elements
 from .official import OFFICIAL_SUM_ATOL, official_loss_target
 from .presets import PRESETS
 
@@ -101,11 +102,13 @@ def _reduce(per_pixel: Tensor, valid: Tensor, reduction: str) -> Tensor:
 
 
 def _paper_target(
-    target: Tensor, disp: Tensor | None, num_bins: int, min_scale: float, dtype: torch.dtype
+    target: Tensor, disp: Tensor | None, num_bins: int, min_scale: float, dtype: torch.dtype, normalize: bool
 ) -> tuple[tuple[Tensor, Tensor, Tensor] | None, Tensor]:
     """Rendering coefficients (None for a dense target) and valid pixels, preset ``"paper"``."""
     if target.dim() == 5:
-        mu_c, inv_b, log_c, total = mixture_coefficients(target, num_bins, min_scale, dtype)
+        mu_c, inv_b, log_c, total = mixture_coefficients(
+            target, num_bins, min_scale, dtype, norm_range=None if normalize else AT_MOST_ONE
+        )
         coeffs: tuple[Tensor, Tensor, Tensor] | None = (mu_c, inv_b, log_c)
         valid = total > 0
     else:
@@ -129,6 +132,7 @@ def mixture_laplacian_ce(
     preset: str = "paper",
     min_scale: float = MIN_SCALE,
     chunk_elements: int | None = None,
+    normalize: bool = True,
 ) -> Tensor:
     """Cross-entropy between predicted distributions and MIDAS's mixture-of-Laplacians target.
 
@@ -168,6 +172,9 @@ def mixture_laplacian_ce(
         min_scale: Floor of the Laplace scales (:data:`midas_loss.mixture.MIN_SCALE`).
         chunk_elements: Size of one rendering chunk in elements (speed/memory only); None
             picks :func:`midas_loss.mixture.default_chunk_elements` for the device.
+        normalize: Divide the mixture by its total weight (True, MIDAS) or by ``max(total, 1)``
+            (False: weights summing to at most 1 are used as given, the ADL release's target,
+            :class:`~midas_loss.ADLTarget`). Mode parameters and preset ``"paper"`` only.
 
     Returns:
         A scalar (``"mean"``, ``"sum"``) or (B, H, W) map (``"none"``) in float32, or float64
@@ -188,9 +195,15 @@ def mixture_laplacian_ce(
     if chunk_elements is None:
         chunk_elements = default_chunk_elements(preds[0].device)
     check_number("chunk_elements", chunk_elements, minimum=1, integer=True)
+    check_bool("normalize", normalize)
     b_, d, h, w = preds[0].shape
 
     target = check_target(target, (b_, d, h, w))
+    if not normalize and (preset != "paper" or target.dim() != 5):
+        raise ValueError(
+            "normalize: expected True with preset='official' or a dense target (it applies to mode "
+            f"parameters under preset='paper'), got False with preset={preset!r} and a target of shape {tuple(target.shape)}"
+        )
     tensors, names = [preds[0], target], ["pred", "target"]
     if disp is not None:
         disp = check_disparity("disp", disp, b_, h, w)
@@ -211,7 +224,7 @@ def mixture_laplacian_ce(
         if preset == "official":
             coeffs, valid = official_loss_target(target, disp, d, min_scale, cdtype)
         else:
-            coeffs, valid = _paper_target(target, disp, d, min_scale, cdtype)
+            coeffs, valid = _paper_target(target, disp, d, min_scale, cdtype, normalize)
         if valid_mask is not None:
             valid = valid & valid_mask
     dense = target if target.dim() == 4 else None
@@ -290,6 +303,8 @@ class MixtureLaplacianCE(nn.Module):
         reduction: ``"mean"``, ``"sum"`` or ``"none"``.
         preset: ``"paper"`` or ``"official"`` (see :func:`mixture_laplacian_ce`).
         min_scale: Floor of the Laplace scales.
+        normalize: Divide each mixture by its total weight (True) or by ``max(total, 1)``
+            (False, the ADL release's target; see :func:`mixture_laplacian_ce`).
 
     Shape:
         - pred: (B, D, H, W) or a sequence of them
@@ -307,6 +322,7 @@ class MixtureLaplacianCE(nn.Module):
         reduction: str = "mean",
         preset: str = "paper",
         min_scale: float = MIN_SCALE,
+        normalize: bool = True,
     ) -> None:
         super().__init__()
         self.num_bins = int(check_number("num_bins", num_bins, minimum=1, integer=True))
@@ -317,6 +333,10 @@ class MixtureLaplacianCE(nn.Module):
         self.reduction = check_choice("reduction", reduction, REDUCTIONS)
         self.preset = check_choice("preset", preset, PRESETS)
         self.min_scale = float(check_number("min_scale", min_scale, minimum=0.0, strict_min=True))
+        check_bool("normalize", normalize)
+        if not normalize and self.preset != "paper":
+            raise ValueError(f"normalize: expected True with preset={self.preset!r} (False is for preset='paper'), got False")
+        self.normalize = normalize
 
     def forward(
         self,
@@ -336,12 +356,13 @@ class MixtureLaplacianCE(nn.Module):
             reduction=self.reduction,
             preset=self.preset,
             min_scale=self.min_scale,
+            normalize=self.normalize,
         )
 
     def extra_repr(self) -> str:
         return (
             f"num_bins={self.num_bins}, weights={self.weights}, from_logits={self.from_logits}, "
-            f"reduction={self.reduction!r}, preset={self.preset!r}"
+            f"reduction={self.reduction!r}, preset={self.preset!r}, normalize={self.normalize}"
         )
 
 

@@ -40,6 +40,7 @@ import torch
 from torch import Tensor, nn
 
 from .core.checks import (
+    check_bool,
     check_floating,
     check_mask,
     check_number,
@@ -60,6 +61,7 @@ from .kernels.render import (
 )
 
 __all__ = [
+    "AT_MOST_ONE",
     "MIN_SCALE",
     "DownsampleTarget",
     "RenderMixture",
@@ -73,6 +75,9 @@ __all__ = [
 
 #: Floor applied to every Laplace scale ``b`` before use (the authors' release clamps at 1e-3).
 MIN_SCALE: float = 1e-3
+
+#: The normaliser's range with ``normalize=False``: a mixture is divided by ``max(sum w, 1)``.
+AT_MOST_ONE: tuple[float, float] = (1.0, float("inf"))
 
 
 def laplacian_log_normalizer(
@@ -129,6 +134,7 @@ def render_mixture(
     *,
     min_scale: float = MIN_SCALE,
     chunk_elements: int | None = None,
+    normalize: bool = True,
 ) -> Tensor:
     """Render mode parameters into a dense distribution over ``D = num_bins`` bins.
 
@@ -147,6 +153,10 @@ def render_mixture(
         chunk_elements: Size in elements of one (B, K, D, rows, W) work chunk (speed and
             memory only; at least one row is processed at a time); None picks
             :func:`default_chunk_elements` for the device.
+        normalize: Divide by ``sum_k w_k`` (True) or by ``max(sum_k w_k, 1)`` (False: weights
+            that sum to at most 1 are used as given, as the ADL release's target,
+            :class:`~midas_loss.ADLTarget`, whose weights sum to 0.8 where no other label
+            clusters).
 
     Returns:
         The distribution in float32 for half and float32 params, float64 for float64 params.
@@ -161,9 +171,12 @@ def render_mixture(
     if chunk_elements is None:
         chunk_elements = default_chunk_elements(params.device)
     check_number("chunk_elements", chunk_elements, minimum=1, integer=True)
+    check_bool("normalize", normalize)
     dtype = compute_dtype(params.dtype)
     with torch.no_grad():
-        mu_c, inv_b, log_c, total = mixture_coefficients(params, d, min_scale, dtype)
+        mu_c, inv_b, log_c, total = mixture_coefficients(
+            params, d, min_scale, dtype, norm_range=None if normalize else AT_MOST_ONE
+        )
         b_, k, _, h, w = params.shape
         out = torch.empty((b_, d, h, w), dtype=dtype, device=params.device)
         rows = render_rows_per_chunk(b_, k, d, w, h, chunk_elements)
@@ -187,23 +200,24 @@ def render_mixture(
 
 
 class RenderMixture(nn.Module):
-    """Module form of :func:`render_mixture` (holds ``num_bins`` and ``min_scale``).
+    """Module form of :func:`render_mixture` (holds ``num_bins``, ``min_scale``, ``normalize``).
 
     Shape:
         - params: (B, K, 3, H, W)
         - output: (B, D, H, W), float32 (float64 for float64 params)
     """
 
-    def __init__(self, num_bins: int, *, min_scale: float = MIN_SCALE) -> None:
+    def __init__(self, num_bins: int, *, min_scale: float = MIN_SCALE, normalize: bool = True) -> None:
         super().__init__()
         self.num_bins = int(check_number("num_bins", num_bins, minimum=1, integer=True))
         self.min_scale = float(check_number("min_scale", min_scale, minimum=0.0, strict_min=True))
+        self.normalize = check_bool("normalize", normalize)
 
     def forward(self, params: Tensor) -> Tensor:
-        return render_mixture(params, self.num_bins, min_scale=self.min_scale)
+        return render_mixture(params, self.num_bins, min_scale=self.min_scale, normalize=self.normalize)
 
     def extra_repr(self) -> str:
-        return f"num_bins={self.num_bins}, min_scale={self.min_scale}"
+        return f"num_bins={self.num_bins}, min_scale={self.min_scale}, normalize={self.normalize}"
 
 
 def _dense_rows(target: Tensor, num_bins: int, r0: int, r1: int, min_scale: float) -> Tensor:

@@ -26,6 +26,7 @@ from torch import Tensor, nn
 
 from .core.checks import check_choice, check_number
 from .core.slots import pad_slots
+from .family import target_kind, uses_members
 from .offline.inference import PRECISIONS, Precision, autocast_dtype
 from .offline.stages import run_members
 from .target import MidasTarget
@@ -59,9 +60,14 @@ class OnlineTarget(nn.Module):
     Args:
         members: The pre-trained members; each is called as ``member(left, right)`` and returns
             a probability volume (B, D, H, W) (or a sequence whose last entry is one). They are
-            frozen here: eval mode, no gradients.
+            frozen here: eval mode, no gradients. May be empty when ``target`` reads no volume
+            (:class:`~midas_loss.ADLTarget`); then no member runs.
         num_bins: The student's D; a member whose D differs is refused.
-        target: The target construction (default ``MidasTarget()``, the paper preset).
+        target: Any member of the target family (:mod:`midas_loss.family`): default
+            ``MidasTarget()`` (the paper preset); :class:`~midas_loss.ADLTarget` (built from the
+            crop's label, as ADL's release does, members not run); or a dense
+            :class:`~midas_loss.DistillationTarget` (the way to train the distillation baselines
+            at scale: a dense target is 0.4 GB per SceneFlow image, too large to cache).
         margin: Receptive-field margin of the window around a crop, in pixels.
         pad_to: Padding multiple of the members' input (as generation's ``--pad-to``).
         precision: The members' autocast: ``"fp32"`` (none), ``"bf16"`` or ``"fp16"``.
@@ -78,7 +84,9 @@ class OnlineTarget(nn.Module):
         - disp: (B, h, w), the label of what the student sees
         - crops: B x (y0, x0, h, w), each in its own image, or ``None`` (the images are what
           the student sees)
-        - output: (B, K, 3, h, w), ready for :class:`~midas_loss.MixtureLaplacianCE`
+        - output: (B, K, 3, h, w) for a parameter target, ready for
+          :class:`~midas_loss.MixtureLaplacianCE`; (B, D, h, w) for a dense one, ready for
+          :class:`~midas_loss.DistributionCE` (:func:`~midas_loss.loss_for_target` picks it)
 
     Example:
         >>> class Member(nn.Module):
@@ -102,8 +110,16 @@ class OnlineTarget(nn.Module):
         target_batch_size: int | None = None,
     ) -> None:
         super().__init__()
-        if isinstance(members, nn.Module) or not isinstance(members, Sequence) or not members:
+        target = target if target is not None else MidasTarget()
+        needs_members = uses_members(target)
+        target_kind(target)  # a family member
+        if isinstance(members, nn.Module) or not isinstance(members, Sequence):
             raise TypeError(f"members: expected a non-empty sequence of modules, got {type(members).__name__}")
+        if needs_members and not members:
+            raise TypeError(
+                f"members: expected a non-empty sequence of modules (the target {type(target).__name__} reads "
+                "their volumes), got an empty one"
+            )
         for i, m in enumerate(members):
             if not isinstance(m, nn.Module):
                 raise TypeError(f"members[{i}]: expected an nn.Module, got {type(m).__name__}")
@@ -118,7 +134,8 @@ class OnlineTarget(nn.Module):
         self.precision: Precision = precision
         self.members = nn.ModuleList(members)
         self.members.requires_grad_(False)
-        self.target = target if target is not None else MidasTarget()
+        self.target = target
+        self.needs_members = needs_members
 
     def train(self, mode: bool = True) -> OnlineTarget:
         """The members stay in eval mode whatever the mode of the module around them."""
@@ -152,6 +169,12 @@ class OnlineTarget(nn.Module):
         (h, w), = sizes
         if disp.shape != (b, h, w):
             raise ValueError(f"disp: expected shape {(b, h, w)} (B and the crop size), got {tuple(disp.shape)}")
+        if not self.needs_members:
+            for i, ((lf, _), crop) in enumerate(zip(pairs, crops, strict=True)):
+                _check_crop(i, crop, (h, w), (int(lf.shape[1]), int(lf.shape[2])))
+            with torch.inference_mode():
+                out = self.target(None, disp.to(pairs[0][0].device, torch.float32), num_bins=self.num_bins)
+            return out.clone()
         vols: list[list[Tensor]] = []
         done: list[Tensor] = []
         cast = autocast_dtype(self.precision)
@@ -159,8 +182,7 @@ class OnlineTarget(nn.Module):
         for i, ((lf, rt), crop) in enumerate(zip(pairs, crops, strict=True)):
             y0, x0 = int(crop[0]), int(crop[1])
             height, width = int(lf.shape[1]), int(lf.shape[2])
-            if y0 < 0 or x0 < 0 or y0 + h > height or x0 + w > width:
-                raise ValueError(f"crops[{i}]: expected a crop inside the {height}x{width} image, got {tuple(crop)}")
+            _check_crop(i, crop, (h, w), (height, width))
             top, lft, bot, rgt = crop_window((y0, x0, h, w), (height, width), self.num_bins, self.margin)
             v, d = run_members(
                 list(self.members), lf[:, top:bot, lft:rgt], rt[:, top:bot, lft:rgt], lf.device, self.pad_to, cast,
@@ -171,15 +193,27 @@ class OnlineTarget(nn.Module):
             if len(vols) == per_call or i == b - 1:
                 done.append(self._target(vols, disp[i + 1 - len(vols) : i + 1]))
                 vols = []
-        k = max(int(p.shape[1]) for p in done)
-        params = done[0] if len(done) == 1 else torch.cat([pad_slots(p, k) for p in done])
-        return params.clone()  # a normal tensor, usable in autograd as a constant
+        if len(done) == 1:
+            out = done[0]
+        elif done[0].dim() == 4:  # dense targets: one D
+            out = torch.cat(done)
+        else:
+            k = max(int(p.shape[1]) for p in done)
+            out = torch.cat([pad_slots(p, k) for p in done])
+        return out.clone()  # a normal tensor, usable in autograd as a constant
 
     def _target(self, vols: list[list[Tensor]], disp: Tensor) -> Tensor:
         """The target of consecutive samples from their members' volumes (M per sample)."""
         batch = [torch.cat([s[k] for s in vols]).contiguous() for k in range(len(self.members))]
         with torch.inference_mode():
             return self.target(batch, disp.to(batch[0].device, torch.float32))
+
+
+def _check_crop(i: int, crop: Sequence[int], size: tuple[int, int], image: tuple[int, int]) -> None:
+    """Crop ``i`` lies inside its (H, W) image."""
+    y0, x0 = int(crop[0]), int(crop[1])
+    if y0 < 0 or x0 < 0 or y0 + size[0] > image[0] or x0 + size[1] > image[1]:
+        raise ValueError(f"crops[{i}]: expected a crop inside the {image[0]}x{image[1]} image, got {tuple(crop)}")
 
 
 def _image_pairs(left: Tensor | Sequence[Tensor], right: Tensor | Sequence[Tensor]) -> list[tuple[Tensor, Tensor]]:

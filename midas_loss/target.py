@@ -278,6 +278,12 @@ class MidasTarget(nn.Module):
         (3, True)
     """
 
+    #: The target family's attributes (:mod:`midas_loss.family`): mode parameters, from the
+    #: members' volumes, rendered normalised.
+    output_kind = "params"
+    uses_members = True
+    normalize = True
+
     def __init__(
         self,
         *,

@@ -67,6 +67,18 @@ PUBLIC_API = [
     "save_target",
     "scale_target",
     "soft_argmin",
+    "ADLTarget",
+    "DISTILLATION_METHODS",
+    "DistillationTarget",
+    "DistributionCE",
+    "TARGET_NAMES",
+    "adl_target",
+    "build_target",
+    "distillation_target",
+    "distribution_ce",
+    "loss_for_target",
+    "target_kind",
+    "uses_members",
 ]
 
 #: subcommand -> {longest option string: default}

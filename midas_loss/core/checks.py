@@ -220,6 +220,13 @@ def check_number(
     return value
 
 
+def check_bool(name: str, value: Any) -> bool:
+    """``True`` or ``False`` (not a number or a string that reads like one)."""
+    if not isinstance(value, bool):
+        raise TypeError(f"{name}: expected True or False, got {type(value).__name__} {value!r}")
+    return value
+
+
 def check_optional_int(name: str, value: Any, *, minimum: int = 1) -> int | None:
     """``None`` or an integer >= ``minimum``."""
     if value is None:
