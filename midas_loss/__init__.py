@@ -8,10 +8,9 @@ family (:mod:`midas_loss.family`): :class:`ADLTarget`, :class:`DistillationTarge
 
 from ._version import __version__
 from .adl import ADLTarget, adl_target
+from .clustering import cluster_modes
 from .distillation import DISTILLATION_METHODS, DistillationTarget, distillation_target
 from .distribution_ce import DistributionCE, distribution_ce
-from .family import TARGET_NAMES, build_target, loss_for_target, target_kind, uses_members
-from .clustering import cluster_modes
 from .estimators import (
     DME,
     ArgmaxDisparity,
@@ -19,6 +18,13 @@ from .estimators import (
     argmax_disparity,
     dme,
     soft_argmin,
+)
+from .family import (
+    TARGET_NAMES,
+    build_target,
+    loss_for_target,
+    target_kind,
+    uses_members,
 )
 from .io import (
     StereoTargetDataset,
@@ -52,20 +58,21 @@ from .presets import PRESETS, Preset, official_label_correction
 from .target import DEFAULT_MAX_MODES, MidasTarget, midas_target
 
 __all__ = [
-    "ADLTarget",
     "D1",
     "DEFAULT_MAX_MODES",
     "DISTILLATION_METHODS",
     "DME",
-    "DistillationTarget",
-    "DistributionCE",
     "EPE",
     "GWCNET_WEIGHTS",
     "PCWNET_WEIGHTS",
     "PRESETS",
     "PSMNET_WEIGHTS",
+    "TARGET_NAMES",
+    "ADLTarget",
     "ArgmaxDisparity",
     "BadPixelRate",
+    "DistillationTarget",
+    "DistributionCE",
     "DownsampleTarget",
     "GenerationSummary",
     "LaplacianCE",
@@ -77,7 +84,6 @@ __all__ = [
     "SoftArgmin",
     "StereoMetrics",
     "StereoTargetDataset",
-    "TARGET_NAMES",
     "__version__",
     "adl_target",
     "argmax_disparity",

@@ -191,7 +191,7 @@ def test_refusals() -> None:
         distillation_target(vols, method="entropy", temperature=0.0)
     with pytest.raises(ValueError, match=r"member: expected only with method='kd'"):
         DistillationTarget("average", member=1)
-    with pytest.raises(ValueError, match="finite|negative|member_probs"):
+    with pytest.raises(ValueError, match=r"finite|negative|member_probs"):
         distillation_target([vols[0], -vols[1]], method="average")
     with pytest.raises(ValueError, match=r"disp: expected shape"):
         distillation_target(vols, torch.ones(1, 3, 3), method="average")
