@@ -220,3 +220,14 @@ def test_device_schedule_ops_do_not_grow_with_the_image(method: str, monkeypatch
         distillation_target(vols, disp, method=method, check_values=False)
     # a + b M: what docs/baselines.md states
     assert (counts[2], five.total) == OPS[method], (counts[2], five.total)
+
+
+@pytest.mark.parametrize("method", DISTILLATION_METHODS)
+def test_device_schedule_gives_the_cpu_result(method: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    vols = members(3, 2, 24, 4, 5, seed=11)
+    disp = torch.rand(2, 4, 5, generator=torch.Generator().manual_seed(1)) * 26 - 1
+    cpu = distillation_target(vols, disp, method=method)
+    monkeypatch.setenv("MIDAS_SCHEDULE", "device")
+    dev = distillation_target(vols, disp, method=method)
+    assert torch.equal(cpu, dev)
+    torch.testing.assert_close(dev.sum(1), torch.ones(2, 4, 5), rtol=0, atol=1e-5)
