@@ -105,7 +105,7 @@ def test_compare_arms_pairs_by_seed_and_checks_the_seeds() -> None:
 def test_study_configuration_and_command_line() -> None:
     study = C.PRESETS["study"]
     assert study.study and study.methods == C.STUDY_ARMS and len(study.seeds) >= 5
-    assert set(C.STUDY_ARMS) == set(C.LABELS) and set(C.TARGETS) <= set(C.LABELS)
+    assert set(C.STUDY_ARMS) | set(C.BASELINE_ARMS) == set(C.LABELS) and set(C.TARGETS) <= set(C.LABELS)
     parser = demo_cli.add_arguments(argparse.ArgumentParser())
     cfg = demo_cli.config_from_args(parser.parse_args(["--study", "--seeds", "0", "1", "2", "--workers", "1"]))
     assert cfg.study and cfg.seeds == (0, 1, 2) and cfg.workers == 1 and cfg.methods == C.STUDY_ARMS
@@ -114,7 +114,7 @@ def test_study_configuration_and_command_line() -> None:
         parser.parse_args(["--study", "--quick"])
     with pytest.raises(ValueError, match="seeds: study=True expected at least 2 seeds"):
         dataclasses.replace(study, seeds=(0,))
-    with pytest.raises(ValueError, match="methods: study=True expected 'laplacian_ce'"):
+    with pytest.raises(ValueError, match=r"methods: study=True expected the compare_to arms \['laplacian_ce'\]"):
         dataclasses.replace(study, methods=("midas", "smooth_l1"))
     with pytest.raises(ValueError, match="member_archs, member_seeds: a 2-member sub-ensemble"):
         dataclasses.replace(study, member_seeds=(0,))

@@ -2,7 +2,9 @@
 
 Also ``python examples/mini_pipeline.py [options]``. ``--study`` runs the same pipeline with
 the study's configuration (every arm of :data:`midas_loss.toy.config.STUDY_ARMS` x 5 seeds)
-and writes the paired statistics against LaplacianCE (``study.md``).
+and writes the paired statistics against LaplacianCE (``study.md``); ``--study baselines``
+runs the paper's baselines and ensemble grid (:data:`midas_loss.toy.config.BASELINE_ARMS` x 3
+seeds) against MIDAS and LaplacianCE, with the paper's orderings (Tables 3-5).
 """
 
 from __future__ import annotations
@@ -33,9 +35,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     g.add_argument("--smoke", action="store_true", help="a few seconds: checks that it runs (CI)")
     g.add_argument(
         "--study",
-        action="store_true",
+        nargs="?",
+        const="study",
+        choices=("study", "baselines"),
+        default=False,
         help="the paired study (<= 90 minutes on 2 idle cores): 6 arms x 5 seeds, "
-        "differences to LaplacianCE with 95%% t-intervals in study.md",
+        "differences to LaplacianCE with 95%% t-intervals in study.md; '--study baselines': "
+        "the paper's Tables 3-5 (ADL, KD, Average, Entropy, Confidence, MIDAS ensembles "
+        "1x1/1x2/2x1/2x2, LaplacianCE) x 3 seeds against MIDAS and LaplacianCE "
+        "(<= 120 minutes on 2 shared cores)",
     )
     p.add_argument("--out", default=None, help=f"output folder (default {d.out!r})")
     p.add_argument(
@@ -45,7 +53,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
         default=None,
         metavar="S",
         help=f"student seeds (default {list(d.seeds)}; --study: "
-        f"{list(PRESETS['study'].seeds)})",
+        f"{list(PRESETS['study'].seeds)}; --study baselines: {list(PRESETS['baselines'].seeds)})",
     )
     p.add_argument("--steps", type=int, default=None, help=f"steps per student (default {d.steps})")
     p.add_argument(
@@ -92,7 +100,7 @@ def config_from_args(args: argparse.Namespace) -> DemoConfig:
     """The :class:`DemoConfig` that parsed arguments of :func:`add_arguments` describe."""
     preset = "smoke" if args.smoke else "quick" if args.quick else "default"
     if args.study:
-        preset = "study"
+        preset = args.study
     cfg = PRESETS[preset]
     kw: dict[str, Any] = {}
     for name in (

@@ -1,6 +1,7 @@
 """Settings of the toy mini-pipeline: :class:`DemoConfig`, its named :data:`PRESETS`, the student
-methods (:data:`METHODS`, the study's :data:`ABLATIONS`, all of them in :data:`LABELS`), the
-target caches the MIDAS methods train on (:data:`TARGETS`) and the evaluation thresholds.
+methods (:data:`METHODS`, the study's :data:`ABLATIONS`, the paper's baselines and ensemble
+grid :data:`BASELINES`, all of them in :data:`LABELS`), the targets the methods train on
+(:data:`TARGETS`) and the evaluation thresholds.
 """
 
 from __future__ import annotations
@@ -13,6 +14,8 @@ from ..core.checks import check_choice, check_number
 
 __all__ = [
     "ABLATIONS",
+    "BASELINES",
+    "BASELINE_ARMS",
     "LABELS",
     "METHODS",
     "PRESETS",
@@ -22,12 +25,34 @@ __all__ = [
     "DemoConfig",
     "Method",
     "TargetSpec",
+    "grid_members",
+    "spec_members",
     "two_members",
 ]
 
 Method = Literal[
-    "smooth_l1", "laplacian_ce", "midas", "midas_no_filter", "midas_official", "midas_two"
+    "smooth_l1",
+    "laplacian_ce",
+    "midas",
+    "midas_no_filter",
+    "midas_official",
+    "midas_two",
+    "adl",
+    "kd",
+    "average",
+    "entropy",
+    "confidence",
+    "midas_1x1",
+    "midas_1x2",
+    "midas_2x1",
 ]
+
+#: A target of the family (:data:`midas_loss.TARGET_NAMES`).
+TargetName = Literal["midas", "adl", "kd", "average", "entropy", "confidence"]
+
+#: The members a target is built from: the whole ensemble, :func:`two_members`, or the grid
+#: cell (number of architectures, number of seeds) of :func:`grid_members`.
+Members = Literal["all", "two"] | tuple[int, int]
 
 #: The student training methods of the mini-pipeline (its default) and their table labels.
 METHODS: dict[str, str] = {
@@ -43,8 +68,22 @@ ABLATIONS: dict[str, str] = {
     "midas_two": "MIDAS (2-member ensemble)",
 }
 
+#: The paper's baselines (Tables 3 and 4: ADL's label-only target, ensemble distillation) and
+#: the MIDAS ensembles of its Table 5 that the toy's 2 architectures x 2 seeds allow (the full
+#: 2x2 ensemble is ``"midas"``).
+BASELINES: dict[str, str] = {
+    "adl": "ADL (label only)",
+    "kd": "KD (first member)",
+    "average": "Average (distillation)",
+    "entropy": "Entropy (distillation)",
+    "confidence": "Confidence (CA-MKD)",
+    "midas_1x1": "MIDAS 1x1",
+    "midas_1x2": "MIDAS 1x2",
+    "midas_2x1": "MIDAS 2x1",
+}
+
 #: Every method a student can be trained with, and its label.
-LABELS: dict[str, str] = {**METHODS, **ABLATIONS}
+LABELS: dict[str, str] = {**METHODS, **ABLATIONS, **BASELINES}
 
 #: The arms of the study (``--study``), in table order; LaplacianCE is the baseline.
 STUDY_ARMS: tuple[str, ...] = (
@@ -56,23 +95,46 @@ STUDY_ARMS: tuple[str, ...] = (
     "midas_two",
 )
 
+#: The arms of ``--study baselines`` (the paper's Tables 3-5 at toy scale), in table order:
+#: the uni-modal label (Table 3's first row, Table 5's 0x0), ADL, MIDAS (the full 2x2
+#: ensemble), the four distillation targets, the smaller MIDAS ensembles.
+BASELINE_ARMS: tuple[str, ...] = (
+    "laplacian_ce",
+    "adl",
+    "midas",
+    "kd",
+    "average",
+    "entropy",
+    "confidence",
+    "midas_1x1",
+    "midas_1x2",
+    "midas_2x1",
+)
+
 
 @dataclass(frozen=True)
 class TargetSpec:
-    """How the targets of a MIDAS method are made and trained on.
+    """How the targets of a method are made and trained on.
+
+    The loss follows the target's kind (:func:`midas_loss.loss_for_target`): mixture
+    parameters (MIDAS, ADL) train through ``MixtureLaplacianCE``, dense distributions
+    (distillation) through ``DistributionCE``.
 
     Attributes:
-        cache: Folder of the targets under the output folder.
-        args: Further ``midas-loss generate`` arguments.
-        members: ``"all"``: the whole ensemble; ``"two"``: two of its members
-            (:func:`two_members`).
+        cache: Folder of the targets under the output folder: ``midas-loss generate``'s
+            parameter cache for ``target="midas"``, else one ``.npy`` per image
+            (:mod:`midas_loss.toy.targets`): ADL's parameters, the dense distillation targets.
+        args: Further ``midas-loss generate`` arguments (``target="midas"`` only).
+        members: The ensemble members the target is built from (:func:`spec_members`).
         preset: The loss's preset (``MixtureLaplacianCE(preset=...)``).
+        target: The target's name in the family (:func:`midas_loss.build_target`).
     """
 
     cache: str
     args: tuple[str, ...] = ()
-    members: Literal["all", "two"] = "all"
+    members: Members = "all"
     preset: Literal["paper", "official"] = "paper"
+    target: TargetName = "midas"
 
 
 def two_members(archs: Sequence[str], seeds: Sequence[int]) -> list[tuple[str, int]]:
@@ -101,6 +163,56 @@ def two_members(archs: Sequence[str], seeds: Sequence[int]) -> list[tuple[str, i
     return [(archs[0], seeds[0]), (archs[0], seeds[1])]
 
 
+def grid_members(
+    archs: Sequence[str], seeds: Sequence[int], num_archs: int, num_seeds: int
+) -> list[tuple[str, int]]:
+    """The (architecture, seed) of the ``num_archs x num_seeds`` ensemble of the paper's
+    Table 5: the first ``num_seeds`` seeds of each of the first ``num_archs`` architectures.
+
+    Args:
+        archs: The ensemble's architectures (``DemoConfig.member_archs``).
+        seeds: Its seeds per architecture (``DemoConfig.member_seeds``).
+        num_archs: Architectures of the sub-ensemble, at least 1.
+        num_seeds: Seeds per architecture, at least 1.
+
+    Returns:
+        ``num_archs * num_seeds`` pairs, architecture by architecture.
+
+    Raises:
+        ValueError: The ensemble has fewer architectures or seeds than asked for.
+    """
+    check_number("num_archs", num_archs, minimum=1, integer=True)
+    check_number("num_seeds", num_seeds, minimum=1, integer=True)
+    if num_archs > len(archs) or num_seeds > len(seeds):
+        raise ValueError(
+            f"member_archs, member_seeds: a {num_archs}x{num_seeds} sub-ensemble expected at "
+            f"least {num_archs} architectures and {num_seeds} seeds, got {len(archs)} x {len(seeds)}"
+        )
+    return [(a, s) for a in archs[:num_archs] for s in seeds[:num_seeds]]
+
+
+def spec_members(
+    members: Members, archs: Sequence[str], seeds: Sequence[int]
+) -> list[tuple[str, int]]:
+    """The (architecture, seed) of the members a :class:`TargetSpec` names, in the
+    ensemble's order (architecture by architecture).
+
+    Args:
+        members: ``"all"``, ``"two"`` (:func:`two_members`) or ``(num_archs, num_seeds)``
+            (:func:`grid_members`).
+        archs: The ensemble's architectures.
+        seeds: Its seeds per architecture.
+
+    Returns:
+        The members.
+    """
+    if members == "all":
+        return [(a, s) for a in archs for s in seeds]
+    if members == "two":
+        return two_members(archs, seeds)
+    return grid_members(archs, seeds, *members)
+
+
 #: The target caches of the MIDAS methods. ``--min-pts 1`` is exactly ``--keep-noise`` at the
 #: default ``min_pts = 2`` (tests/test_examples.py::test_min_pts_one_is_no_filtering).
 TARGETS: dict[str, TargetSpec] = {
@@ -108,6 +220,14 @@ TARGETS: dict[str, TargetSpec] = {
     "midas_no_filter": TargetSpec("cache_no_filter", ("--min-pts", "1")),
     "midas_official": TargetSpec("cache_official", ("--preset", "official"), preset="official"),
     "midas_two": TargetSpec("cache_two", members="two"),
+    "midas_1x1": TargetSpec("cache_1x1", members=(1, 1)),
+    "midas_1x2": TargetSpec("cache_1x2", members=(1, 2)),
+    "midas_2x1": TargetSpec("cache_2x1", members=(2, 1)),
+    "adl": TargetSpec("cache_adl", target="adl"),
+    "kd": TargetSpec("cache_kd", target="kd"),
+    "average": TargetSpec("cache_average", target="average"),
+    "entropy": TargetSpec("cache_entropy", target="entropy"),
+    "confidence": TargetSpec("cache_confidence", target="confidence"),
 }
 
 #: Bad-pixel thresholds (px) of the evaluation.
@@ -142,9 +262,12 @@ class DemoConfig:
         full_bins: D of the full-resolution evaluation (Motorcycle reaches ~60 px).
         eval_scale: The main evaluation's resolution, with D = ``num_bins``: ``"half"``
             (250x370) or ``"quarter"`` (125x185, for fast tests).
-        study: Also write the paired statistics against LaplacianCE (``study.md``, the
-            ``"study"`` entry of ``results.json``, ``figures/study_*.png``); needs
-            ``"laplacian_ce"`` and another method, and at least 2 seeds.
+        study: Also write the paired statistics against the ``compare_to`` arms (``study.md``,
+            the ``"study"`` and ``"comparisons"`` entries of ``results.json``,
+            ``figures/study_*.png``); needs them and another method, and at least 2 seeds.
+        compare_to: The arms every other arm is compared with, seed by seed (the first one
+            in the figures and in ``results.json["study"]``; the others in
+            ``results.json["comparisons"]``).
         figures: Write PNG figures (needs matplotlib).
         progress: Show progress bars (tqdm) or periodic lines.
     """
@@ -171,6 +294,7 @@ class DemoConfig:
     full_bins: int = 64
     eval_scale: Literal["half", "quarter"] = "half"
     study: bool = False
+    compare_to: tuple[str, ...] = ("laplacian_ce",)
     figures: bool = True
     progress: bool = True
 
@@ -211,13 +335,19 @@ class DemoConfig:
         if len(set(self.methods)) != len(self.methods):
             raise ValueError(f"methods: expected distinct methods, got {self.methods}")
         check_choice("eval_scale", self.eval_scale, ("half", "quarter"))
-        if "midas_two" in self.methods:
-            two_members(self.member_archs, self.member_seeds)
+        for m in self.methods:
+            if m in TARGETS:
+                spec_members(TARGETS[m].members, self.member_archs, self.member_seeds)
+        if not self.compare_to or len(set(self.compare_to)) != len(self.compare_to):
+            raise ValueError(f"compare_to: expected distinct methods, got {self.compare_to}")
+        for i, m in enumerate(self.compare_to):
+            check_choice(f"compare_to[{i}]", m, tuple(LABELS))
         if self.study:
-            if "laplacian_ce" not in self.methods or len(self.methods) < 2:
+            missing = [m for m in self.compare_to if m not in self.methods]
+            if missing or len(self.methods) < 2:
                 raise ValueError(
-                    "methods: study=True expected 'laplacian_ce' (the baseline) and at least "
-                    f"one other method, got {self.methods}"
+                    f"methods: study=True expected the compare_to arms {list(self.compare_to)} "
+                    f"(the baselines) and at least one other method, got {self.methods}"
                 )
             if len(self.seeds) < 2:
                 raise ValueError(
@@ -236,11 +366,20 @@ class DemoConfig:
 #: Named configurations: ``default`` (the full run), ``quick`` (fewer pairs, steps and seeds,
 #: half resolution only), ``smoke`` (the CI test, evaluated at quarter resolution) and
 #: ``study`` (the paired study: the default's data, ensemble and training, every arm of
-#: :data:`STUDY_ARMS` x 5 seeds, sized for <= 90 minutes on an idle 2-core machine). Running
-#: times: docs/mini_pipeline.md.
+#: :data:`STUDY_ARMS` x 5 seeds, sized for <= 90 minutes on an idle 2-core machine) and
+#: ``baselines`` (the paper's Tables 3-5: the same data, ensemble and training, every arm of
+#: :data:`BASELINE_ARMS` x 3 seeds, compared with MIDAS and with LaplacianCE; sized for
+#: <= 120 minutes on a shared 2-core machine). Running times: docs/mini_pipeline.md.
 PRESETS: dict[str, DemoConfig] = {
     "default": DemoConfig(),
     "study": DemoConfig(out="midas_study", methods=STUDY_ARMS, seeds=(0, 1, 2, 3, 4), study=True),
+    "baselines": DemoConfig(
+        out="midas_baselines",
+        methods=BASELINE_ARMS,
+        seeds=(0, 1, 2),
+        study=True,
+        compare_to=("midas", "laplacian_ce"),
+    ),
     "quick": DemoConfig(
         train_pairs=48,
         member_seeds=(0,),

@@ -13,13 +13,18 @@ Stages (``python examples/mini_pipeline.py`` or ``midas-loss demo``):
    exactly MIDAS *without biased-knowledge filtering* (with ``min_pts = 2`` a DBSCAN noise
    point is a point with no neighbour within the radius; with ``min_pts = 1`` such a point is
    a cluster of its own, which is what ``drop_noise=False`` keeps; every other cluster is
-   unchanged); in the study also ``--preset official`` and the paper preset from a 2-member
-   ensemble (:func:`~midas_loss.toy.config.two_members`).
+   unchanged); in the study also ``--preset official`` and the paper preset from smaller
+   ensembles (:func:`~midas_loss.toy.config.spec_members`: the 2-member ablation, the grid of
+   the paper's Table 5); with distillation methods the dense targets, one ``.npy`` per image
+   (:mod:`~midas_loss.toy.targets`).
 4. **students**: train one student per method and seed, from the same initialisation and data
    order per seed (:func:`student_jobs`): smooth-L1 on soft-argmin (PSMNet's loss),
-   ``LaplacianCE`` (the uni-modal target), ``MixtureLaplacianCE`` on the MIDAS targets (read
-   back through :class:`~midas_loss.io.StereoTargetDataset`), and the same on the other
-   caches (the official preset's with ``MixtureLaplacianCE(preset="official")``).
+   ``LaplacianCE`` (the uni-modal target), and every method of
+   :data:`~midas_loss.toy.config.TARGETS` on its target with the loss its kind asks for
+   (:func:`midas_loss.loss_for_target`): ``MixtureLaplacianCE`` on the MIDAS caches (read back
+   through :class:`~midas_loss.io.StereoTargetDataset`; the official preset's with
+   ``preset="official"``) and on ADL's target (built from the label in the step,
+   ``normalize=False``), ``DistributionCE`` on the dense distillation targets.
 5. **evaluation**: every member and student on the real Middlebury 2014 Motorcycle pair that
    scikit-image ships (:func:`~midas_loss.toy.load_motorcycle`), at half resolution with D = 48
    and at full resolution with D = ``full_bins`` (the weights do not depend on D), with
@@ -35,13 +40,15 @@ all settings are fixed before it is loaded, and every number that comes out is r
 Outputs under ``out``: ``data/`` (the training set), ``cache_*/`` (targets),
 ``checkpoints/``, ``results.json`` (configuration, timings, every number per seed),
 ``table.md`` (the printed tables) and ``figures/*.png`` (disparity and error maps, needs
-matplotlib). With ``study=True`` (``--study``) also the paired statistics against
-LaplacianCE (:mod:`~midas_loss.toy.stats`): ``results.json["study"]``, ``study.md`` and
-``figures/study_<resolution>.png`` (:mod:`~midas_loss.toy.study`).
+matplotlib). With ``study=True`` (``--study``) also the paired statistics against the
+``compare_to`` arms (:mod:`~midas_loss.toy.stats`): ``results.json["study"]`` (the first) and
+``["comparisons"]`` (the others), ``study.md`` and ``figures/study_<resolution>.png``
+(:mod:`~midas_loss.toy.study`).
 
 Modules: :mod:`~midas_loss.toy.config` (settings), :mod:`~midas_loss.toy.training` (networks,
 training, evaluation), :mod:`~midas_loss.toy.runner` (worker processes, time estimate, target
-command line), :mod:`~midas_loss.toy.report` (tables, figures); this module runs the stages.
+command line), :mod:`~midas_loss.toy.targets` (the ensemble module, the dense targets),
+:mod:`~midas_loss.toy.report` (tables, figures); this module runs the stages.
 """
 
 from __future__ import annotations
@@ -60,7 +67,7 @@ from typing import Any
 import torch
 
 from ..core.progress import Progress
-from .config import LABELS, METHODS, PRESETS, TARGETS, DemoConfig, two_members
+from .config import LABELS, METHODS, PRESETS, TARGETS, DemoConfig
 from .report import format_tables, jsonable, write_figures
 from .runner import (
     Runner,
@@ -73,6 +80,12 @@ from .runner import (
 )
 from .stats import compare_arms
 from .study import format_study, write_study_figures
+from .targets import (
+    NPY_TARGETS,
+    ensemble_function,
+    write_ensemble_module,
+    write_npy_targets,
+)
 from .training import constant_rows, load_images
 
 __all__ = ["METHODS", "PRESETS", "DemoConfig", "base_job", "run_pipeline", "student_jobs"]
@@ -114,8 +127,8 @@ def student_jobs(
         cfg: The settings.
         out: The output folder (checkpoints, target caches).
         base: The keys every job shares (data, network width, D, optimiser, evaluation).
-        slots: Method -> slots K of its cache (every method of ``cfg.methods`` in
-            :data:`~midas_loss.toy.config.TARGETS`).
+        slots: Method -> slots K of its ``midas-loss generate`` cache (every MIDAS method of
+            ``cfg.methods``).
 
     Returns:
         One job per seed and method.
@@ -135,10 +148,9 @@ def student_jobs(
                 checkpoint=str(out / "checkpoints" / f"student_{name}.pt"),
             )
             if m in TARGETS:
+                spec = TARGETS[m]
                 job.update(
-                    cache=str(out / TARGETS[m].cache),
-                    num_slots=slots[m],
-                    loss_preset=TARGETS[m].preset,
+                    cache=str(out / spec.cache), num_slots=slots.get(m), loss_preset=spec.preset
                 )
             jobs.append(job)
     return jobs
@@ -266,35 +278,34 @@ def run_pipeline(
         bar.close()
         timings["ensemble"] = time.perf_counter() - t0
 
-        # 3. targets, with the real command line
+        # 3. targets: the real command line for MIDAS, the dense distillation targets
         t0 = time.perf_counter()
-        ens_py = out / "ensemble.py"
-        ens_py.write_text(
-            '"""The toy ensemble of the mini-pipeline (written by midas_loss.toy.pipeline)."""\n\n'
-            "from midas_loss.toy.training import load_members\n\n"
-            f"CHECKPOINTS = {[j['checkpoint'] for j in member_jobs]!r}\n\n\n"
-            "def members():\n    return load_members(CHECKPOINTS)\n"
-        )
-        if "midas_two" in cfg.methods:
-            two = [
-                str(out / "checkpoints" / f"member_{a}-s{s}.pt")
-                for a, s in two_members(cfg.member_archs, cfg.member_seeds)
-            ]
-            with open(ens_py, "a") as f:
-                f.write(
-                    f"\n\nTWO = {two!r}  # the 2-member ensemble of the ablation\n\n\n"
-                    "def two_members():\n    return load_members(TWO)\n"
-                )
+        ckpts = {(j["arch"], j["init_seed"] - 1000): j["checkpoint"] for j in member_jobs}
+        ens_py = write_ensemble_module(cfg, out, ckpts)
         slots: dict[str, int] = {}
         for m in cfg.methods:
-            if m not in TARGETS:
+            if m not in TARGETS or TARGETS[m].target != "midas":
                 continue
             spec = TARGETS[m]
-            fn = "two_members" if spec.members == "two" else "members"
             say(f"3/4 targets ({LABELS[m]}):")
             cache = out / spec.cache
-            generate_targets(cfg, out, filelist, cache, f"{ens_py}:{fn}", list(spec.args), say, generate)
+            generate_targets(
+                cfg, out, filelist, cache, f"{ens_py}:{ensemble_function(m)}", list(spec.args), say, generate
+            )
             slots[m] = num_slots(cache)
+        npy = {
+            TARGETS[m].target: str(out / TARGETS[m].cache)
+            for m in cfg.methods
+            if m in TARGETS and TARGETS[m].target in NPY_TARGETS
+        }
+        if npy:
+            say(f"3/4 targets ({', '.join(npy)}): one .npy per image")
+            bar = Progress(
+                cfg.train_pairs, "3/4 targets (.npy)", unit="image", enabled=cfg.progress, every=15
+            )
+            args = (str(data), str(filelist), list(ckpts.values()), npy)
+            runner.map(write_npy_targets, [(*args, s, cfg.num_bins) for s in shards], bar)
+            bar.close()
         timings["targets"] = time.perf_counter() - t0
 
         # 4. students
@@ -355,7 +366,11 @@ def run_pipeline(
     t0 = time.perf_counter()
     results["figures"] = write_figures(results, maps, out, say) if cfg.figures else []
     if cfg.study:
-        results["study"] = compare_arms(results["students"], list(resolutions))
+        base, *others = cfg.compare_to
+        results["study"] = compare_arms(results["students"], list(resolutions), baseline=base)
+        results["comparisons"] = {
+            b: compare_arms(results["students"], list(resolutions), baseline=b) for b in others
+        }
         if cfg.figures:
             results["figures"] += write_study_figures(results, out, say)
     timings["report"] = time.perf_counter() - t0

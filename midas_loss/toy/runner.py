@@ -5,7 +5,8 @@
   progress to the driver through a queue;
 * :class:`Runner`: a pool of one-thread worker processes (or this process, for
   ``workers = 1``) that feeds a :class:`~midas_loss.core.progress.Progress` bar;
-* the time estimate: :func:`calibrate`, :func:`schedule`, :func:`estimate_seconds`;
+* the time estimate: :func:`calibrate`, :func:`schedule`, :func:`estimate_seconds` (from
+  :mod:`midas_loss.toy.estimate`);
 * the target stage: :func:`generate_targets` runs the real ``midas-loss generate`` command line
   (in this process through the entry point its caller hands in, for one worker; else in a
   subprocess, under ``torch.distributed.run`` for several), :func:`num_slots` reads back the
@@ -30,8 +31,9 @@ import torch
 
 from ..core.processes import worker_context
 from ..core.progress import Progress
-from .config import TARGETS, DemoConfig, two_members
-from .training import build_net, evaluate_checkpoint, train
+from .config import DemoConfig
+from .estimate import calibrate, estimate_seconds, schedule
+from .training import evaluate_checkpoint, train
 
 __all__ = [
     "Runner",
@@ -161,105 +163,6 @@ class Runner:
             global _REPORT
             _REPORT = None
             torch.set_num_threads(self._old_threads)
-
-
-def calibrate(cfg: DemoConfig) -> dict[str, float]:
-    """Seconds per training step (per architecture, one thread) and per generated image."""
-    old = torch.get_num_threads()
-    torch.set_num_threads(cfg.threads)
-    try:
-        g = torch.Generator().manual_seed(0)
-        b, h, w = cfg.batch_size, cfg.height, cfg.width
-        left, right = torch.rand(b, 3, h, w, generator=g), torch.rand(b, 3, h, w, generator=g)
-        disp = cfg.disp_range[0] + (cfg.disp_range[1] - cfg.disp_range[0]) * torch.rand(
-            b, h, w, generator=g
-        )
-        out: dict[str, float] = {}
-        from ..losses import laplacian_ce
-
-        for arch in sorted(set(cfg.member_archs) | {cfg.student_arch}):
-            net = build_net(arch, cfg.net_width, cfg.num_bins, seed=0)
-            opt = torch.optim.Adam(net.parameters())
-            times = []
-            for _ in range(3):
-                t0 = time.perf_counter()
-                _p, logits = net(left, right, return_logits=True)
-                laplacian_ce(logits, disp, from_logits=True).backward()
-                opt.step()
-                opt.zero_grad()
-                times.append(time.perf_counter() - t0)
-            out[f"step_{arch}"] = min(times[1:])
-            net.eval()
-            with torch.no_grad():
-                t0 = time.perf_counter()
-                net(left[:1], right[:1])
-                out[f"forward_{arch}"] = time.perf_counter() - t0
-        return out
-    finally:
-        torch.set_num_threads(old)
-
-
-def schedule(times: list[float], workers: int) -> float:
-    """Wall time of greedy list scheduling of the job times on ``workers`` slots."""
-    slots = [0.0] * max(1, min(workers, len(times) or 1))
-    for t in sorted(times, reverse=True):
-        slots[slots.index(min(slots))] += t
-    return max(slots)
-
-
-def estimate_seconds(cfg: DemoConfig, calib: dict[str, float]) -> dict[str, float]:
-    """Estimated wall seconds per stage from :func:`calibrate`'s measurements.
-
-    A cost model: the measured step and forward times, scaled by fixed per-stage constants
-    (seconds per rendered pair, seconds per generated image and member for the target, an
-    evaluation as a multiple of a forward pass, throughput lost per extra busy core) and
-    scheduled greedily on ``cfg.workers``. Each MIDAS method of ``cfg.methods`` generates its
-    own targets (:data:`~midas_loss.toy.config.TARGETS`) with its members' forward passes.
-
-    Args:
-        cfg: The settings.
-        calib: :func:`calibrate`'s result.
-
-    Returns:
-        Seconds per stage (``startup``, ``data``, ``ensemble``, ``targets``, ``students``) and
-        their ``total``.
-    """
-    par = 1.0 if cfg.workers == 1 else 1.0 / 0.9
-    px = cfg.height * cfg.width / (64 * 128)
-    data = (
-        schedule([0.05 * px * cfg.train_pairs / max(1, cfg.workers)] * cfg.workers, cfg.workers)
-        * par
-    )
-    eval_px = {"half": 1.0, "quarter": 0.25}[cfg.eval_scale]
-    eval_one = 60 * calib[f"forward_{cfg.student_arch}"] / px * (eval_px + 4 * cfg.full_resolution)
-    members = [
-        cfg.member_steps * calib[f"step_{a}"] + eval_one
-        for a in cfg.member_archs
-        for _ in cfg.member_seeds
-    ]
-    everyone = [(a, s) for a in cfg.member_archs for s in cfg.member_seeds]
-    gen = 0.0
-    for m in cfg.methods:
-        if m in TARGETS:
-            used = everyone
-            if TARGETS[m].members == "two":
-                used = two_members(cfg.member_archs, cfg.member_seeds)
-            per_image = sum(calib[f"forward_{a}"] for a, _ in used) + 0.025 * px * len(used)
-            gen += cfg.train_pairs * per_image / cfg.workers * par + 8.0
-    students = [
-        cfg.steps * calib[f"step_{cfg.student_arch}"] * 1.05 + eval_one
-        for _ in cfg.methods
-        for _ in cfg.seeds
-    ]
-    est = {
-        "startup": 5.0 if cfg.workers > 1 else 0.0,
-        "data": data,
-        "ensemble": schedule(members, cfg.workers) * par,
-        "targets": gen,
-        "students": schedule(students, cfg.workers) * par,
-    }
-    est["total"] = sum(est.values())
-    return est
 
 
 def generate_targets(

@@ -80,8 +80,57 @@ def _header(results: dict[str, Any]) -> list[str]:
     return lines
 
 
+def _differences(
+    st: dict[str, Any], res: str, est: str, hits: list[str]
+) -> list[str]:
+    """The table of every arm's paired difference to ``st``'s baseline at (``res``, ``est``);
+    the differences whose interval excludes 0 are appended to ``hits``."""
+    base = st["baseline"]
+    by_metric = st["cells"][res][est]
+    lines = [
+        f"| arm - {LABELS[base]} | " + " | ".join(_HEADS[m] for m in METRICS) + " |",
+        "|---|" + "---:|" * len(METRICS),
+    ]
+    for arm in (a for a in st["arms"] if a != base):
+        diffs = [by_metric[m][arm]["difference"] for m in METRICS]
+        lines.append(f"| {LABELS[arm]} | " + " | ".join(_interval(d) for d in diffs) + " |")
+        for m, d in zip(METRICS, diffs, strict=True):
+            if _excludes_zero(d):
+                hits.append(
+                    f"- {res}, {_ESTIMATORS[est]}, {_HEADS[m]}: {LABELS[arm]} - "
+                    f"{LABELS[base]} = {d['mean']:+.2f} {_UNITS[m]}, interval "
+                    f"[{d['low']:+.2f}, {d['high']:+.2f}] "
+                    f"({'better' if d['high'] < 0 else 'worse'}; lower in "
+                    f"{d['better']}/{d['n']} seeds)"
+                )
+    return lines
+
+
+def _hits(st: dict[str, Any], hits: list[str]) -> list[str]:
+    """The list of the differences to ``st``'s baseline whose interval excludes 0."""
+    base = st["baseline"]
+    total = (len(st["arms"]) - 1) * len(METRICS) * sum(len(v) for v in st["cells"].values())
+    lines = [f"## Differences to {LABELS[base]} whose interval excludes 0", ""]
+    lines += hits or [f"- none: every interval against {LABELS[base]} contains 0."]
+    return [
+        *lines,
+        "",
+        f"{len(hits)} of {total} intervals exclude 0. With {total} comparisons at "
+        f"{st['confidence']:.0%}, about {total * (1 - st['confidence']):.1f} would exclude 0 "
+        "by chance if no arm differed from the baseline; the intervals are not corrected for "
+        "multiple comparisons, and the metrics (and both resolutions) are strongly correlated. "
+        "Everything else is a difference this study cannot tell from zero.",
+        "",
+    ]
+
+
 def format_study(results: dict[str, Any]) -> str:
     """``study.md``: the per-arm tables and the paired differences, with their intervals.
+
+    The differences to the first baseline (``results["study"]``) follow each per-arm table;
+    those to the further baselines (``results["comparisons"]``) have their own sections; when
+    the arms of one of the paper's Tables 3-5 were trained, its orderings follow
+    (:func:`~midas_loss.toy.paper.format_orderings`).
 
     Args:
         results: The pipeline's result with its ``"study"`` entry (or the ``results.json``
@@ -90,18 +139,21 @@ def format_study(results: dict[str, Any]) -> str:
     Returns:
         The Markdown text.
     """
+    from .paper import format_orderings
+
     st = results["study"]
-    base = st["baseline"]
-    others = [a for a in st["arms"] if a != base]
     lines = _header(results)
     hits: list[str] = []
-    total = 0
+    titles: dict[tuple[str, str], str] = {}
     for res, by_est in st["cells"].items():
         shape = results.get("evaluation_sizes", {}).get(res)
         size = f"{shape[0]}x{shape[1]}, " if shape else ""
         for est, by_metric in by_est.items():
-            title = f"Motorcycle, {res} resolution ({size}D = {results['resolutions'][res]}), "
-            lines += [f"## {title}{_ESTIMATORS[est]}", ""]
+            titles[res, est] = (
+                f"Motorcycle, {res} resolution ({size}D = {results['resolutions'][res]}), "
+                f"{_ESTIMATORS[est]}"
+            )
+            lines += [f"## {titles[res, est]}", ""]
             lines.append(
                 "| arm (n seeds) | " + " | ".join(_HEADS[m] for m in METRICS) + " |"
             )
@@ -113,42 +165,15 @@ def format_study(results: dict[str, Any]) -> str:
                     for m in METRICS
                 ]
                 lines.append(f"| {LABELS[arm]} (n={n}) | " + " | ".join(cells) + " |")
-            lines += [
-                "",
-                f"| arm - {LABELS[base]} | "
-                + " | ".join(_HEADS[m] for m in METRICS)
-                + " |",
-            ]
-            lines.append("|---|" + "---:|" * len(METRICS))
-            for arm in others:
-                diffs = [by_metric[m][arm]["difference"] for m in METRICS]
-                lines.append(
-                    f"| {LABELS[arm]} | "
-                    + " | ".join(_interval(d) for d in diffs)
-                    + " |"
-                )
-                for m, d in zip(METRICS, diffs, strict=True):
-                    total += 1
-                    if _excludes_zero(d):
-                        hits.append(
-                            f"- {res}, {_ESTIMATORS[est]}, {_HEADS[m]}: {LABELS[arm]} - "
-                            f"{LABELS[base]} = {d['mean']:+.2f} {_UNITS[m]}, interval "
-                            f"[{d['low']:+.2f}, {d['high']:+.2f}] "
-                            f"({'better' if d['high'] < 0 else 'worse'}; lower in "
-                            f"{d['better']}/{d['n']} seeds)"
-                        )
-            lines.append("")
-    lines += ["## Differences whose interval excludes 0", ""]
-    lines += hits or [f"- none: every interval against {LABELS[base]} contains 0."]
-    lines += [
-        "",
-        f"{len(hits)} of {total} intervals exclude 0. With {total} comparisons at "
-        f"{st['confidence']:.0%}, about {total * (1 - st['confidence']):.1f} would exclude 0 "
-        "by chance if no arm differed from the baseline; the intervals are not corrected for "
-        "multiple comparisons, and the metrics (and both resolutions) are strongly correlated. "
-        "Everything else is a difference this study cannot tell from zero.",
-        "",
-    ]
+            lines += ["", *_differences(st, res, est, hits), ""]
+    lines += _hits(st, hits)
+    for other in results.get("comparisons", {}).values():
+        lines += [f"## Against {LABELS[other['baseline']]}", ""]
+        more: list[str] = []
+        for res, est in titles:
+            lines += [f"### {titles[res, est]}", "", *_differences(other, res, est, more), ""]
+        lines += ["#" + h if h.startswith("## ") else h for h in _hits(other, more)]
+    lines += format_orderings(st)
     return "\n".join(lines)
 
 

@@ -1,11 +1,17 @@
 """Training and evaluation of the mini-pipeline's networks (internal API of the toy pipeline).
 
 A *job* is a plain dict (picklable, so it runs in a spawned worker) with the keys ``name``,
-``arch``, ``width``, ``num_bins``, ``method`` (a key of :data:`~midas_loss.toy.config.METHODS`),
+``arch``, ``width``, ``num_bins``, ``method`` (a key of :data:`~midas_loss.toy.config.LABELS`),
 ``init_seed``, ``data_seed``, ``steps``, ``batch_size``, ``lr``, ``root``, ``filelist``,
-``cache`` and ``num_slots`` (the target cache of the MIDAS methods, else ``None``),
+``cache`` and ``num_slots`` (the target cache of the method: a ``midas-loss generate`` cache
+and its slots, or a folder of dense targets with ``num_slots = None``; else ``None``),
 ``resolutions`` (evaluation name -> D) and ``checkpoint`` (where the weights go); optionally
-``loss_preset`` (``"paper"``, the default, or ``"official"``: the MIDAS loss's preset).
+``loss_preset`` (``"paper"``, the default, or ``"official"``: the mixture loss's preset).
+
+The methods of :data:`~midas_loss.toy.config.TARGETS` train on their target
+(:func:`midas_loss.build_target` of its name) with the loss its kind asks for
+(:func:`midas_loss.loss_for_target`): MIDAS on its ``midas-loss generate`` cache, ADL and the
+distillation methods on their ``.npy`` caches (:mod:`midas_loss.toy.targets`).
 
 The initial weights depend only on ``arch``, ``width`` and ``init_seed``, the batches only on
 the number of pairs, ``batch_size``, ``steps`` and ``data_seed`` (:func:`batch_order`): jobs
@@ -18,6 +24,7 @@ from __future__ import annotations
 import math
 import os
 from collections.abc import Callable, Sequence
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -33,6 +40,7 @@ if TYPE_CHECKING:
 
 __all__ = [
     "batch_order",
+    "batch_targets",
     "build_net",
     "constant_rows",
     "evaluate_checkpoint",
@@ -40,6 +48,8 @@ __all__ = [
     "load_members",
     "load_net",
     "lr_factor",
+    "npy_path",
+    "read_npy_targets",
     "scores",
     "train",
 ]
@@ -180,8 +190,7 @@ def train(
         The trained network, in evaluation mode.
     """
     from ..estimators import soft_argmin
-    from ..io import StereoTargetDataset
-    from ..losses import LaplacianCE, MixtureLaplacianCE
+    from ..losses import LaplacianCE
 
     d = int(job["num_bins"])
     net = build_net(job["arch"], job["width"], d, seed=job["init_seed"]).train()
@@ -189,20 +198,7 @@ def train(
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: lr_factor(s, job["steps"]))
     method = job["method"]
     lefts, rights, disps = load_images(job["root"], job["filelist"])
-    targets: StereoTargetDataset | None = None
-    if method in TARGETS:
-        targets = StereoTargetDataset(
-            job["filelist"],
-            job["root"],
-            job["cache"],
-            None,
-            normalize="unit",
-            num_slots=job["num_slots"],
-        )
-        if len(targets) != len(disps):
-            raise ValueError(f"{job['cache']}: expected {len(disps)} samples, got {len(targets)}")
-        preset = job.get("loss_preset", "paper")
-        mixture_ce = MixtureLaplacianCE(d, from_logits=True, preset=preset)
+    batch_target = batch_targets(job, d, len(disps)) if method in TARGETS else None
     laplace_ce = LaplacianCE(d, from_logits=True)
     batches = batch_order(len(disps), int(job["batch_size"]), int(job["steps"]), job["data_seed"])
     report_every = max(1, job["steps"] // 50)
@@ -224,10 +220,10 @@ def train(
         elif method == "laplacian_ce":
             loss = laplace_ce(logits, disp)
         else:
-            if targets is None:  # pragma: no cover - set above for these methods
-                raise RuntimeError(f"method {method!r}: no target dataset")
-            target = torch.stack([targets[int(i)][3] for i in idx])
-            loss = mixture_ce(logits, target, disp)
+            if batch_target is None:  # pragma: no cover - set above for these methods
+                raise RuntimeError(f"method {method!r}: no target")
+            target_of, target_loss = batch_target
+            loss = target_loss(logits, target_of(idx), disp)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
@@ -248,6 +244,68 @@ def train(
         job["checkpoint"],
     )
     return net.eval()
+
+
+def batch_targets(
+    job: dict[str, Any], num_bins: int, num_pairs: int
+) -> tuple[Callable[[Tensor], Tensor], torch.nn.Module]:
+    """The target of a batch and the loss its kind asks for, for a job of a method of
+    :data:`~midas_loss.toy.config.TARGETS` (internal API).
+
+    Args:
+        job: The job (its ``method``, ``cache``, ``num_slots``, ``loss_preset``, data).
+        num_bins: D.
+        num_pairs: The number of training pairs (the cache must hold as many).
+
+    Returns:
+        A function of the batch's indices (into the file list) that returns its target, and
+        ``loss_for_target(build_target(name), D, from_logits=True, preset=...)``.
+
+    Raises:
+        ValueError: The job's cache holds another number of samples than the file list.
+    """
+    from ..family import build_target, loss_for_target
+
+    spec = TARGETS[job["method"]]
+    module = build_target(spec.target, **({"num_bins": num_bins} if spec.target == "adl" else {}))
+    loss = loss_for_target(
+        module, num_bins, from_logits=True, preset=job.get("loss_preset", spec.preset)
+    )
+    cache = job["cache"]
+    if spec.target != "midas":  # one .npy per image
+        found = len(list(Path(cache).glob("[0-9]*[0-9].npy")))
+        if found != num_pairs:
+            raise ValueError(f"{cache}: expected {num_pairs} targets, got {found}")
+        return (lambda idx: read_npy_targets(cache, idx)), loss
+    from ..io import StereoTargetDataset
+
+    targets = StereoTargetDataset(
+        job["filelist"], job["root"], cache, None, normalize="unit", num_slots=job["num_slots"]
+    )
+    if len(targets) != num_pairs:
+        raise ValueError(f"{cache}: expected {num_pairs} samples, got {len(targets)}")
+    return (lambda idx: torch.stack([targets[int(i)][3] for i in idx])), loss
+
+
+def npy_path(cache: str | os.PathLike[str], index: int) -> Path:
+    """The ``.npy`` target of training image ``index`` (its row in the file list) in ``cache``."""
+    return Path(cache) / f"{index:06d}.npy"
+
+
+def read_npy_targets(cache: str | os.PathLike[str], indices: Any) -> Tensor:
+    """The cached ``.npy`` targets of a batch.
+
+    Args:
+        cache: The cache folder (:func:`midas_loss.toy.targets.write_npy_targets`).
+        indices: The images' rows in the file list (a tensor or a sequence of ints).
+
+    Returns:
+        float32 targets.
+
+    Shape:
+        - output: (B, D, H, W) or (B, K, 3, H, W)
+    """
+    return torch.stack([torch.from_numpy(np.load(npy_path(cache, int(i)))) for i in indices])
 
 
 def scores(pred: Tensor, gt: Tensor, num_bins: int) -> dict[str, float]:
