@@ -69,7 +69,7 @@ def test_baseline_arms_and_their_targets() -> None:
 def test_baselines_preset_and_command_line() -> None:
     b = C.PRESETS["baselines"]
     assert b.study and b.methods == C.BASELINE_ARMS and b.compare_to == ("midas", "laplacian_ce")
-    assert len(b.seeds) == 3 and b.steps == C.PRESETS["study"].steps
+    assert len(b.seeds) == 3 and b.steps == 300 and b.member_steps == C.PRESETS["study"].member_steps
     parser = demo_cli.add_arguments(argparse.ArgumentParser())
     cfg = demo_cli.config_from_args(parser.parse_args(["--study", "baselines", "--workers", "1"]))
     assert cfg.methods == C.BASELINE_ARMS and cfg.compare_to == ("midas", "laplacian_ce")
