@@ -119,7 +119,7 @@ def test_cache_and_online_exclude_each_other(tmp_path: Path) -> None:
         with pytest.raises(ValueError, match="cached and online targets exclude each other"):
             glue.check_args(_args(name, tmp_path, midas_cache="c", midas_online="e.py:m"), messages.append)
         assert "expected --midas-cache DIR or --midas-online ENSEMBLE_SPEC, got --midas-cache c --midas-online e.py:m" in messages[0]
-        with pytest.raises(ValueError, match=r"--midas-online: only --loss midas reads it, got --loss laplacian"):
+        with pytest.raises(ValueError, match=r"--midas-online: only --loss midas and --loss distill read it, got --loss laplacian"):
             glue.check_args(_args(name, tmp_path, loss="laplacian", midas_online="e.py:m"))
         with pytest.raises(ValueError, match=r"or --midas-online ENSEMBLE_SPEC .*got neither"):
             glue.check_args(_args(name, tmp_path))

@@ -17,6 +17,7 @@ import torch
 from test_adapters_capture import ThreadedReplicas, fake_device_key, load, pair
 from torch import nn
 
+from midas_loss import DistillationTarget, DistributionCE, MixtureLaplacianCE, OnlineTarget, adl_target
 from midas_loss.adapters import GWCNET_LAYOUT, PCWNET_LAYOUT, replica_loss
 from midas_loss.adapters import capture as capture_mod
 from midas_loss.adapters import loss as loss_mod
@@ -38,13 +39,27 @@ def _labels(b: int, h: int, w: int, seed: int = 3) -> tuple[torch.Tensor, torch.
     return disp, params
 
 
+def _dense(b: int, h: int, w: int, seed: int = 4) -> torch.Tensor:
+    """A dense target (B, D, H, W): distributions, and pixels without mass (left out)."""
+    g = torch.Generator().manual_seed(seed)
+    t = torch.softmax(torch.randn(b, D, h, w, generator=g) * 2, 1)
+    t[0, :, 0, :3] = 0
+    return t
+
+
 def _step(model: nn.Module, net: nn.Module, module: object, layout: object, **kwargs: object) -> tuple[float, list[torch.Tensor]]:
     left, right = pair(b=5, h=4, w=8)
     disp, params = _labels(5, 4, 8)
     mask = layout.upstream_mask(disp, D)  # type: ignore[attr-defined]
+    target: torch.Tensor | None = params
+    if kwargs.get("loss") == "distill":  # a dense target as the members' would be (they do not run here)
+        kwargs = {**kwargs, "online": OnlineTarget([nn.Identity()], num_bins=D, target=DistillationTarget("entropy"))}
+        target = _dense(5, 4, 8)
+    elif kwargs.get("loss") == "adl":  # built by each replica from its rows of the label
+        target = None
     ad = TrainingAdapter(model, layout, module, "disparity_regression", "function", **kwargs)  # type: ignore[arg-type]
     net.zero_grad()
-    loss = ad.loss(model(left, right), disp, mask, params)
+    loss = ad.loss(model(left, right), disp, mask, target)
     loss.backward()
     ad.remove()
     return float(loss.detach()), [p.grad.clone() for p in net.parameters()]
@@ -56,6 +71,10 @@ def _step(model: nn.Module, net: nn.Module, module: object, layout: object, **kw
         ("gwcnet", {"loss": "midas", "preset": "paper"}),
         ("gwcnet", {"loss": "midas", "preset": "official"}),
         ("pcwnet", {"loss": "laplacian", "from_logits": True}),
+        ("gwcnet", {"loss": "adl"}),
+        ("pcwnet", {"loss": "adl", "from_logits": True}),
+        ("gwcnet", {"loss": "distill"}),
+        ("pcwnet", {"loss": "distill"}),
     ],
 )
 def test_per_replica_loss_equals_the_single_device_loss(
@@ -104,6 +123,15 @@ def test_count_follows_the_loss_rule() -> None:
     assert int(loss_mod.valid_count(vols, disp, mask, None, loss="laplacian", preset="paper")) == int(
         (mask & (disp > 0) & (disp < D)).sum()
     )
+    # the baselines: ADL's target (unnormalised weights) and a dense target
+    for loss, target, criterion in (
+        ("adl", adl_target(disp, D), MixtureLaplacianCE(D, normalize=False, reduction="sum")),
+        ("distill", _dense(2, 4, 6), DistributionCE(D, reduction="sum")),
+    ):
+        n = loss_mod.valid_count(vols, disp, mask, target, loss=loss, preset="paper")
+        assert 0 < int(n) < disp.numel()
+        mean = MixtureLaplacianCE(D, normalize=False) if loss == "adl" else DistributionCE(D)
+        torch.testing.assert_close(criterion(vols, target, disp, mask) / n, mean(vols, target, disp, mask))
 
 
 def test_replicas_must_cover_the_batch() -> None:

@@ -48,7 +48,7 @@ def test_flags_that_would_do_nothing_are_refused(name: str, tmp_path: Path) -> N
     msg = _refused(name, tmp_path, loss="laplacian", midas_cache="c", preset="official")
     assert "--midas-cache: only --loss midas reads it, got --loss laplacian" in msg
     assert "--preset: only --loss midas reads it, got --loss laplacian" in msg
-    assert "--midas-logits: only --loss midas and --loss laplacian use it, got --loss smoothl1" in _refused(
+    assert "--midas-logits: only the distribution losses (--loss midas, laplacian, adl, distill) use it, got --loss smoothl1" in _refused(
         name, tmp_path, midas_logits=True
     )
     for ok in ({}, {"loss": "midas", "midas_cache": "c"}, {"loss": "laplacian", "midas_logits": True},
@@ -75,7 +75,7 @@ def test_kitti_has_no_cached_targets_and_pcwnet_finetune_flag(tmp_path: Path) ->
         assert "--dataset: --loss midas reads the cached targets in the sceneflow data set only" in msg
         assert msg.endswith("got --dataset kitti")
         GLUE[name].check_args(_args(name, tmp_path, loss="laplacian", dataset="kitti"))
-    assert "--midas-no-finetune: only --loss midas and --loss laplacian use it" in _refused(
+    assert "--midas-no-finetune: only the distribution losses (--loss midas, laplacian, adl, distill) use it" in _refused(
         "pcwnet", tmp_path, midas_no_finetune=True
     )
 

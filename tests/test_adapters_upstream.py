@@ -10,7 +10,9 @@ the repository's own training step (``train`` / ``train_sample`` of its ``main.p
 * ``--loss smoothl1`` (the default) gives exactly the loss of the unpatched code on the same
   batch and initialisation;
 * ``--loss midas`` gives a finite loss that decreases over a few steps on a fixed batch;
-* ``--loss laplacian`` gives a finite loss.
+* ``--loss laplacian`` gives a finite loss;
+* ``--loss adl`` (ADL's target from the crop's label, in the loss) gives a finite loss that
+  decreases over a few steps on the plain batch.
 
 The data set holds both layouts of the same samples (PSMNet's ``frames_cleanpass`` +
 ``frames_disparity``, GwcNet's and PCWNet's ``frames_finalpass`` + ``disparity/``); the one cache
@@ -362,7 +364,7 @@ def _apply(name: str, repo: Path) -> None:
         env={**os.environ, "PYTHONPATH": str(ROOT)},
     )
     assert r.returncode == 0, r.stdout + r.stderr
-    assert "--loss {smoothl1,midas,laplacian}" in r.stdout
+    assert "--loss {smoothl1,midas,laplacian,adl,distill}" in r.stdout
 
 
 def _flags(name: str, data: Path, tmp: Path) -> list[str]:
@@ -458,6 +460,10 @@ def _integration(name: str, env: str, tmp_path: Path, data: Path, cache: Path) -
     )
     results["laplacian"] = lap["losses"]
     assert all(np.isfinite(lap["losses"]))
+    # ADL's target from the crop's label, in the loss: the plain batch, no cache
+    adl = _run(tmp_path, repo, "step", [*base, "--cpu", "--loss", "adl"], steps=STEPS, batch="batch.pt")
+    results["adl"] = adl["losses"]
+    assert all(np.isfinite(adl["losses"])) and adl["losses"][-1] < adl["losses"][0]
     print(name, json.dumps(results))
     return results
 

@@ -76,6 +76,10 @@ def test_refused_before_the_first_step(name: str, env: str, tmp_path: Path, data
         ([*midas, "--preset", "official"], "--preset: expected 'paper', the preset of the cached targets"),
         ([*midas, "--maxdisp", "32"], f"--maxdisp: expected the {MAXDISP} disparity bins the cache was generated for"),
         (["--loss", "midas", "--midas-cache", str(empty)], "1 of 1 have none"),
+        (["--loss", "adl", "--midas-cache", str(cache)], "--midas-cache: --loss adl builds its target from each crop's label"),
+        (["--loss", "distill", "--distill-method", "kd"], "--loss distill: expected --midas-online ENSEMBLE_SPEC (it trains on dense targets"),
+        (["--loss", "distill", "--midas-online", "e.py:m"], "--loss distill: expected --distill-method {kd,average,entropy,confidence}"),
+        (["--distill-method", "kd"], "--distill-method: only --loss distill uses it, got --loss smoothl1"),
     ]
     if name == "psmnet":
         cases += [

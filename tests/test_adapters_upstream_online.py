@@ -7,7 +7,8 @@ own training step builds the target with two block-matching members and one rand
 upstream member of the same repository (imported in isolation: its volumes never reach the
 student's capture), then trains on it: finite losses that decrease on a fixed batch. The
 ``--midas-online-*`` options go through the patched argument parser (margin 8, one sample per
-target call).
+target call). ``--loss distill`` with each ``--distill-method`` trains on the dense target the same
+members build in the step.
 """
 
 from __future__ import annotations
@@ -84,4 +85,31 @@ def test_online_training_step(name: str, env: str, tmp_path: Path) -> None:
     out = _run(tmp_path, repo, "step", flags, steps=STEPS, batch="online_batch.pt")
     losses = out["losses"]
     print(name, losses)
+    assert all(np.isfinite(losses)) and losses[-1] < losses[0]
+
+
+@pytest.mark.parametrize("method", ["kd", "average", "entropy", "confidence"])
+@pytest.mark.parametrize(
+    ("name", "env"),
+    [("psmnet", "MIDAS_PSMNET"), ("gwcnet", "MIDAS_GWCNET"), ("pcwnet", "MIDAS_PCWNET")],
+)
+def test_distillation_training_step(name: str, env: str, method: str, tmp_path: Path) -> None:
+    """``--loss distill --distill-method METHOD``: the members' dense target (B, D, h, w) built in
+    the repository's own training step, then trained on: finite losses that decrease."""
+    src = _checkout(env)
+    data = tmp_path / "data"
+    _write_data(data)
+    repo = tmp_path / name
+    shutil.copytree(src, repo, symlinks=True)
+    _write_stubs(tmp_path / "stubs")
+    _apply(name, repo)
+    flags = [*_flags(name, data, tmp_path), "--cpu", "--loss", "distill", "--distill-method", method,
+             "--midas-online", _ensemble(tmp_path, name, src), "--midas-online-margin", "8"]
+    _run(tmp_path, repo, "batch", flags, batch="distill_batch.pt")
+    batch = torch.load(tmp_path / "distill_batch.pt", weights_only=False)
+    entries = batch["midas_target"] if isinstance(batch, dict) else batch[3]
+    assert sorted(entries) == ["crop", "left", "right"]  # the same online entries as --loss midas
+    out = _run(tmp_path, repo, "step", flags, steps=STEPS, batch="distill_batch.pt")
+    losses = out["losses"]
+    print(name, method, losses)
     assert all(np.isfinite(losses)) and losses[-1] < losses[0]

@@ -3,7 +3,8 @@
 * :mod:`~midas_loss.adapters.capture`: record the probability volumes of a network's heads by
   rebinding its regression in the model's module namespace (no model file is edited).
 * :mod:`~midas_loss.adapters.heads`: head layouts (pairing, weights) and the loss that replaces
-  the smooth-L1 with :class:`~midas_loss.MixtureLaplacianCE` / :class:`~midas_loss.LaplacianCE`;
+  the smooth-L1 with :class:`~midas_loss.MixtureLaplacianCE` / :class:`~midas_loss.LaplacianCE`
+  (or, for the paper's baselines, the loss of their target, :func:`~midas_loss.loss_for_target`);
   :mod:`~midas_loss.adapters.loss`: :class:`AdapterLoss`, which reads the capture and computes
   each ``nn.DataParallel`` replica's part on its own device.
 * :mod:`~midas_loss.adapters.repositories`: one table of per-repository constants (pinned
@@ -16,7 +17,8 @@
   :mod:`~midas_loss.adapters.cachecheck` and :mod:`~midas_loss.adapters.startup` (refusals
   before the first step), :mod:`~midas_loss.adapters.data` (cached targets in the upstream
   loaders), :mod:`~midas_loss.adapters.online` (``--midas-online``: targets built in the
-  training step), :mod:`~midas_loss.adapters.training`, :mod:`~midas_loss.adapters.member`,
+  training step), :mod:`~midas_loss.adapters.baselines` (the target of each ``--loss``: MIDAS,
+  ADL from the label, the members' dense distillation targets), :mod:`~midas_loss.adapters.training`, :mod:`~midas_loss.adapters.member`,
   :mod:`~midas_loss.adapters.upstream`, :mod:`~midas_loss.adapters.compat`: the pieces.
 * ``python -m midas_loss.adapters apply|revert|status {psmnet,gwcnet,pcwnet} PATH``: the patches
   shipped as ``midas_loss/adapters/patches`` (from the source tree's top-level ``adapters/``

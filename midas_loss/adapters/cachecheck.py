@@ -6,7 +6,10 @@
 are not decoded). A run is refused when a training sample has no file, when files were generated
 for another number of disparity bins than ``--maxdisp``, or with another preset than ``--preset``,
 or by another version of their preset's target algorithm than this package's
-(:func:`~midas_loss.io.algorithm.algorithm_problem`), or cannot be read. Files without metadata
+(:func:`~midas_loss.io.algorithm.algorithm_problem`), or hold another target than the run's (an
+ADL cache of ``midas-loss generate --target adl`` under ``--loss midas``, whose loss would render
+ADL's weights normalised: ``--loss adl`` builds ADL's target from each crop's label instead), or
+cannot be read. Files without metadata
 (the authors' release) cannot be checked; the report says how many there are. The patched
 ``main.py`` runs it at start-up with ``--loss midas``; ``python -m midas_loss.adapters check
 NAME PATH --midas-cache DIR`` runs it alone, on the training samples the repository's own loader
@@ -77,6 +80,9 @@ class CacheReport:
         stale: Why files were built by another target algorithm than this package's (see
             :func:`~midas_loss.io.algorithm.algorithm_problem`) -> those files.
         names: How the messages name the settings (the adapters' flags by default).
+        targets: The target a file's settings name (``"midas"`` when they name none, as before
+            other targets could be cached) -> those files.
+        target: The target the run trains on (None: not checked).
     """
 
     cache: str
@@ -91,6 +97,8 @@ class CacheReport:
     preset: str
     stale: dict[str, tuple[str, ...]] = dataclasses.field(default_factory=dict)
     names: CacheNames = ADAPTER_NAMES
+    targets: dict[str, tuple[str, ...]] = dataclasses.field(default_factory=dict)
+    target: str | None = None
 
     def problems(self) -> list[str]:
         """One line per reason to refuse the run (empty when the cache fits)."""
@@ -118,6 +126,12 @@ class CacheReport:
                 out.append(
                     f"{n.preset}: expected {preset!r}, the preset of the cached targets "
                     f"({len(files)} file(s), e.g. {files[0]}), got {n.preset} {self.preset}"
+                )
+        for name, files in sorted(self.targets.items()):
+            if self.target is not None and name != self.target:
+                out.append(
+                    f"{n.cache}: expected cached {self.target!r} targets, but {len(files)} file(s) hold "
+                    f"{name!r} targets (written by {n.generate} --target {name}, e.g. {_some(files)})"
                 )
         for why, files in sorted(self.stale.items()):
             out.append(
@@ -162,6 +176,7 @@ def check_cache(
     preset: str,
     threads: int = 8,
     names: CacheNames = ADAPTER_NAMES,
+    target: str | None = None,
 ) -> CacheReport:
     """Check the metadata of the cache files of a run's training samples (no target decoded).
 
@@ -173,6 +188,8 @@ def check_cache(
         preset: The run's ``--preset``.
         threads: Threads reading the metadata.
         names: How the report's messages name the settings.
+        target: The target the run trains on (``"midas"`` for the adapters' ``--loss midas``);
+            files that hold another are refused. None: not checked.
 
     Returns:
         The :class:`CacheReport`; :meth:`CacheReport.problems` is empty when the cache fits.
@@ -197,6 +214,7 @@ def check_cache(
     bins: dict[int, list[str]] = {}
     presets: dict[str, list[str]] = {}
     stale: dict[str, list[str]] = {}
+    targets: dict[str, list[str]] = {}
     bare: list[str] = []
     with ThreadPoolExecutor(max_workers=max(1, threads)) as pool:
         for path, meta in pool.map(_metadata, files):
@@ -209,6 +227,8 @@ def check_cache(
                 settings = meta.get("settings") or {}
                 if settings.get("preset") is not None:  # files of hand-made caches may not say
                     presets.setdefault(str(settings["preset"]), []).append(path)
+                if isinstance(settings, dict) and settings:  # no target named: MIDAS's (older files)
+                    targets.setdefault(str(settings.get("target", "midas")), []).append(path)
                 why = algorithm_problem(meta)
                 if why is not None:
                     stale.setdefault(why, []).append(path)
@@ -217,6 +237,7 @@ def check_cache(
         unreadable=tuple(unreadable), bins={k: tuple(v) for k, v in bins.items()},
         presets={k: tuple(v) for k, v in presets.items()}, no_metadata=tuple(bare),
         maxdisp=int(maxdisp), preset=preset, stale={k: tuple(v) for k, v in stale.items()}, names=names,
+        targets={k: tuple(v) for k, v in targets.items()}, target=target,
     )
 
 

@@ -7,8 +7,11 @@ deep-supervision weight of each output, and which outputs have no volume (PCWNet
 refinement ``disp_finetune``, which keeps its smooth-L1 term).
 
 :func:`adapter_loss` combines the captured volumes, put in the order of the returned outputs,
-with :func:`~midas_loss.losses.mixture_laplacian_ce` (``"midas"``) or
-:func:`~midas_loss.losses.laplacian_ce` (``"laplacian"``) and adds the smooth-L1 terms of the
+with :func:`~midas_loss.losses.mixture_laplacian_ce` (``"midas"``),
+:func:`~midas_loss.losses.laplacian_ce` (``"laplacian"``) or the loss of the paper's baselines'
+targets (:func:`~midas_loss.loss_for_target`: ``"adl"``, ADL's target built from the label,
+trained with ``MixtureLaplacianCE(normalize=False)``; ``"distill"``, a dense distillation target,
+trained with :class:`~midas_loss.DistributionCE`) and adds the smooth-L1 terms of the
 volume-less outputs; :func:`volume_loss` and :func:`residual_loss` are its two parts, which
 :class:`~midas_loss.adapters.loss.AdapterLoss` also computes one ``DataParallel`` replica at a
 time.
@@ -24,9 +27,13 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from torch import nn
+
 from ..core.checks import check_choice, check_number, check_tensor
 from ..estimators import soft_argmin
+from ..family import loss_for_target
 from ..losses import laplacian_ce, mixture_laplacian_ce
+from .baselines import baseline_target, label_target
 
 __all__ = [
     "GWCNET_LAYOUT",
@@ -44,8 +51,9 @@ __all__ = [
     "volume_loss",
 ]
 
-AdapterLossName = Literal["midas", "laplacian"]
-LOSSES: tuple[str, ...] = ("midas", "laplacian")
+AdapterLossName = Literal["midas", "laplacian", "adl", "distill"]
+#: The distribution losses of a patched ``main.py`` (``--loss``; ``"smoothl1"`` is upstream's).
+LOSSES: tuple[str, ...] = ("midas", "laplacian", "adl", "distill")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -246,29 +254,43 @@ def volume_loss(
     preset: str,
     scale: float,
     reduction: Literal["mean", "sum"] = "mean",
+    target_module: nn.Module | None = None,
 ) -> Tensor:
     """The weighted CE of the paired volumes (:func:`pair_volumes` order), reduced over the
     valid pixels (``"mean"``) or summed (``"sum"``, for the per-replica sums).
 
+    ``loss="adl"`` without ``target`` builds ADL's target from ``disp`` here
+    (:func:`label_target` with :func:`baseline_target`); ``"adl"`` and ``"distill"`` train
+    through :func:`~midas_loss.loss_for_target` of that module (``MixtureLaplacianCE`` with
+    the target's ``normalize``, or ``DistributionCE``).
+
     Shape:
         - vols: (B, D, H, W) each
         - disp, mask: (B, H, W)
-        - target: (B, K, 3, H, W)
+        - target: (B, K, 3, H, W) (``"midas"``, ``"adl"``) or (B, D, H, W) (``"distill"``)
         - output: scalar
     """
-    if loss == "midas":
-        if target is None:
-            raise ValueError(
-                "target: loss='midas' needs the cached mode parameters (B, K, 3, H, W), got None"
-            )
+    if loss == "laplacian":
+        return laplacian_ce(
+            list(vols), disp, mask, scale=scale, weights=layout.volume_weights,
+            from_logits=from_logits, reduction=reduction,
+        )
+    d = int(vols[0].shape[1])
+    module = None if loss == "midas" else baseline_target(loss, target_module, d)
+    if target is None and loss == "adl":
+        target = label_target(module, disp, d)  # type: ignore[arg-type]
+    if target is None:
+        what = "the cached mode parameters (B, K, 3, H, W)" if loss == "midas" else "the members' dense target (B, D, H, W)"
+        raise ValueError(f"target: loss={loss!r} needs {what}, got None")
+    if module is None:
         return mixture_laplacian_ce(
             list(vols), target, disp, mask, weights=layout.volume_weights,
             from_logits=from_logits, preset=preset, reduction=reduction,
         )
-    return laplacian_ce(
-        list(vols), disp, mask, scale=scale, weights=layout.volume_weights,
-        from_logits=from_logits, reduction=reduction,
+    criterion = loss_for_target(
+        module, d, weights=layout.volume_weights, from_logits=from_logits, reduction=reduction
     )
+    return criterion(list(vols), target, disp, mask)
 
 
 def residual_loss(
@@ -305,17 +327,21 @@ def adapter_loss(
     preset: str = "paper",
     scale: float = 0.8,
     residual: bool = True,
+    target_module: nn.Module | None = None,
 ) -> Tensor:
     """The distribution loss of an upstream network's training step.
 
     ``sum_h w_h CE(volume_h, target) + sum_r w_r smooth_l1(output_r[mask], disp[mask])`` with
     the upstream weights ``w`` (:attr:`HeadLayout.weights`), the CE of
     :func:`~midas_loss.losses.mixture_laplacian_ce` (``loss="midas"``, ``target`` the mode
-    parameters) or :func:`~midas_loss.losses.laplacian_ce` (``loss="laplacian"``, uni-modal
-    around ``disp`` with scale ``scale``), averaged over the valid pixels (``mask`` and the
-    loss's own rule ``0 < disp < D``), and the residual outputs (PCWNet's ``disp_finetune``) on
-    the upstream smooth-L1 (the mean over ``mask``; 0 instead of upstream's NaN for an empty
-    mask) unless ``residual=False``. No host synchronisation.
+    parameters), :func:`~midas_loss.losses.laplacian_ce` (``loss="laplacian"``, uni-modal
+    around ``disp`` with scale ``scale``), ``MixtureLaplacianCE(normalize=False)`` on ADL's
+    target (``loss="adl"``, built from ``disp`` when ``target`` is None) or
+    :class:`~midas_loss.DistributionCE` on a dense target (``loss="distill"``), averaged over
+    the valid pixels (``mask`` and the loss's own rule ``0 < disp < D``), and the residual
+    outputs (PCWNet's ``disp_finetune``) on the upstream smooth-L1 (the mean over ``mask``; 0
+    instead of upstream's NaN for an empty mask) unless ``residual=False``. No host
+    synchronisation.
 
     Args:
         layout: The network's layout.
@@ -324,12 +350,16 @@ def adapter_loss(
         outputs: The returned disparities (used for the residual terms).
         disp: Ground-truth disparity.
         mask: Upstream training mask (None: :meth:`HeadLayout.upstream_mask` with D).
-        target: Mode parameters, required by ``loss="midas"``.
-        loss: ``"midas"`` or ``"laplacian"``.
+        target: Mode parameters (``"midas"``; ``"adl"``: None builds them from ``disp``) or
+            the dense target (``"distill"``); unused by ``"laplacian"``.
+        loss: ``"midas"``, ``"laplacian"``, ``"adl"`` or ``"distill"``.
         from_logits: ``volumes`` are logits.
         preset: Valid-pixel rule of the MIDAS loss (``"paper"`` / ``"official"``).
         scale: Laplace scale of ``loss="laplacian"``.
         residual: Keep the smooth-L1 terms of the volume-less outputs.
+        target_module: ``"adl"``/``"distill"``: the target's module (its kind and
+            ``normalize`` pick the loss; ``"adl"`` builds the target with it); None:
+            ``ADLTarget(num_bins=D)`` / ``DistillationTarget()``.
 
     Returns:
         A scalar loss (float32, float64 for float64 input).
@@ -338,7 +368,7 @@ def adapter_loss(
         - volumes: (B, D, H, W) each
         - outputs: (B, H, W) or (B, 1, H, W) each
         - disp, mask: (B, H, W)
-        - target: (B, K, 3, H, W)
+        - target: (B, K, 3, H, W) or, for ``"distill"``, (B, D, H, W)
     """
     check_choice("loss", loss, LOSSES)
     check_number("scale", scale, minimum=0.0, strict_min=True)
@@ -347,6 +377,6 @@ def adapter_loss(
     disp, mask = labels(layout, disp, mask, vols[0].shape[1])
     total = volume_loss(
         layout, vols, disp, mask, target, loss=loss, from_logits=from_logits, preset=preset,
-        scale=scale,
+        scale=scale, target_module=target_module,
     )
     return residual_loss(layout, outs, disp, mask, total) if residual else total

@@ -15,8 +15,10 @@ valid pixels of the whole batch as on one device. The volume-less outputs (PCWNe
 
 The count follows the valid-pixel rule of :func:`~midas_loss.losses.mixture_laplacian_ce` (the
 training mask, ``0 < disp < D`` and a target with weight for ``preset="paper"``; the release's rule
-for ``preset="official"``) and :func:`~midas_loss.losses.laplacian_ce` (the mask and
-``0 < disp < D``); tests/test_adapters_replicas.py checks that it equals the single-device mean.
+for ``preset="official"``), of the baselines' losses (``--loss adl``: the same rule on ADL's
+target, which each replica builds from its rows of the label; ``--loss distill``: a dense target
+with mass) and of :func:`~midas_loss.losses.laplacian_ce` (the mask and ``0 < disp < D``);
+tests/test_adapters_replicas.py checks that it equals the single-device mean.
 """
 
 from __future__ import annotations
@@ -32,6 +34,7 @@ from ..core.masks import valid_disparity
 from ..kernels.render import mixture_coefficients
 from ..mixture import MIN_SCALE
 from ..official.loss import official_loss_target
+from .baselines import BASELINE_KINDS, baseline_target, label_target
 from .heads import (
     LOSSES,
     AdapterLossName,
@@ -70,10 +73,10 @@ def valid_count(
     """
     d = int(vols[0].shape[1])
     with torch.no_grad():
-        if loss != "midas" or target is None:
+        if loss == "laplacian" or target is None:
             return (mask & valid_disparity(disp, d)).sum()
         cdtype = compute_dtype(*(v.dtype for v in vols), target.dtype)
-        if preset == "official":
+        if loss == "midas" and preset == "official":
             return (mask & official_loss_target(target, disp, d, MIN_SCALE, cdtype)[1]).sum()
         if target.dim() == 5:
             has_target = mixture_coefficients(target, d, MIN_SCALE, cdtype)[3] > 0
@@ -95,6 +98,7 @@ def replica_loss(
     preset: str = "paper",
     scale: float = 0.8,
     residual: bool = True,
+    target_module: nn.Module | None = None,
 ) -> Tensor:
     """:func:`~midas_loss.adapters.heads.adapter_loss` with each replica's volume terms on its
     own device.
@@ -106,9 +110,11 @@ def replica_loss(
             they cover the batch in order (the rows ``DataParallel`` scattered to each).
         outputs: The gathered returned disparities (residual terms).
         disp, mask: Ground truth and training mask of the whole batch (any device).
-        target: Mode parameters of the whole batch (``loss="midas"``), best on the CPU: each
-            replica's rows are copied straight to its device.
-        loss, from_logits, preset, scale, residual: As in ``adapter_loss``.
+        target: The target of the whole batch (mode parameters, or dense for
+            ``loss="distill"``), best on the CPU: each replica's rows are copied straight to its
+            device. ``loss="adl"`` without it: each replica builds ADL's target from its rows of
+            the label, on its device.
+        loss, from_logits, preset, scale, residual, target_module: As in ``adapter_loss``.
 
     Returns:
         The scalar loss on ``disp``'s device: the sum of the replicas' sums over the sum of
@@ -121,7 +127,7 @@ def replica_loss(
         - replicas: (B_r, D, H, W) each, sum of B_r = B
         - outputs: (B, H, W) or (B, 1, H, W) each
         - disp, mask: (B, H, W)
-        - target: (B, K, 3, H, W)
+        - target: (B, K, 3, H, W) or (B, D, H, W)
         - output: scalar
     """
     check_choice("loss", loss, LOSSES)
@@ -143,10 +149,13 @@ def replica_loss(
         rows, start = slice(start, start + n), start + n
         dev = vols[0].device
         d_r, m_r = disp[rows].to(dev, non_blocking=True), mask[rows].to(dev, non_blocking=True)
-        t_r = target[rows].to(dev, non_blocking=True) if target is not None and loss == "midas" else None
+        t_r = target[rows].to(dev, non_blocking=True) if target is not None and loss != "laplacian" else None
+        if t_r is None and loss == "adl":  # from the replica's rows of the label, on its device
+            d = int(vols[0].shape[1])
+            t_r = label_target(baseline_target(loss, target_module, d), d_r, d)
         part = volume_loss(
             layout, vols, d_r, m_r, t_r, loss=loss, from_logits=from_logits, preset=preset,
-            scale=scale, reduction="sum",
+            scale=scale, reduction="sum", target_module=target_module,
         )
         sums.append(part.to(home))
         counts.append(valid_count(vols, d_r, m_r, t_r, loss=loss, preset=preset).to(home))
@@ -162,7 +171,7 @@ class AdapterLoss(nn.Module):
     Args:
         layout: The network's layout (:data:`PSMNET_LAYOUT`, ...).
         capture: The :class:`~midas_loss.adapters.capture.VolumeCapture` of the model.
-        loss: ``"midas"`` or ``"laplacian"``.
+        loss: ``"midas"``, ``"laplacian"``, ``"adl"`` or ``"distill"``.
         from_logits: Use the captured logits (the capture needs ``logits=True``).
         preset: ``"paper"`` or ``"official"`` (MIDAS loss).
         scale: Laplace scale of ``"laplacian"``.
@@ -170,11 +179,15 @@ class AdapterLoss(nn.Module):
             weight 1.3).
         verify: Check the head pairing on every call (:func:`check_pairing`; one host sync per
             replica).
+        target_module: ``"adl"``/``"distill"``: the module of the target (``"adl"`` builds it
+            from the label when no target is given); None: the default one (see
+            :func:`~midas_loss.adapters.baselines.baseline_target`).
 
     Shape:
         - outputs: sequence of (B, H, W)
         - disp, mask: (B, H, W)
-        - target: (B, K, 3, H, W), on any device (copied to each replica's)
+        - target: (B, K, 3, H, W) or (B, D, H, W) (``"distill"``), on any device (copied to
+          each replica's); None for ``"adl"`` builds ADL's target from ``disp``
         - output: scalar
     """
 
@@ -189,6 +202,7 @@ class AdapterLoss(nn.Module):
         scale: float = 0.8,
         residual: bool = True,
         verify: bool = False,
+        target_module: nn.Module | None = None,
     ) -> None:
         super().__init__()
         if not isinstance(layout, HeadLayout):
@@ -201,6 +215,13 @@ class AdapterLoss(nn.Module):
         self.scale = float(check_number("scale", scale, minimum=0.0, strict_min=True))
         self.residual = bool(residual)
         self.verify = bool(verify)
+        if target_module is not None:
+            if self.loss not in BASELINE_KINDS:
+                raise ValueError(
+                    f"target_module: only loss='adl' and loss='distill' take one, got loss={self.loss!r}"
+                )
+            baseline_target(self.loss, target_module, 1)  # refuses a module of another kind now
+        self.target_module = target_module
 
     def forward(
         self,
@@ -220,15 +241,15 @@ class AdapterLoss(nn.Module):
             return replica_loss(
                 self.layout, parts, outputs, disp, mask, target, loss=self.loss,  # type: ignore[arg-type]
                 from_logits=self.from_logits, preset=self.preset, scale=self.scale,
-                residual=self.residual,
+                residual=self.residual, target_module=self.target_module,
             )
         vols = parts[0][1]
-        if target is not None and self.loss == "midas":
+        if target is not None and self.loss != "laplacian":
             target = target.to(vols[0].device, non_blocking=True)
         return adapter_loss(
             self.layout, vols, outputs, disp, mask, target, loss=self.loss,  # type: ignore[arg-type]
             from_logits=self.from_logits, preset=self.preset, scale=self.scale,
-            residual=self.residual,
+            residual=self.residual, target_module=self.target_module,
         )
 
     def extra_repr(self) -> str:

@@ -1,4 +1,6 @@
-"""``--midas-online ENSEMBLE_SPEC``: MIDAS targets built in the training step (internal API).
+"""``--midas-online ENSEMBLE_SPEC``: targets built by the members in the training step (internal
+API): MIDAS's (``--loss midas``) or a dense distillation target (``--loss distill``, see
+:mod:`~midas_loss.adapters.baselines`).
 
 Instead of reading a cached target, the patched SceneFlow datasets return, under the key the
 cached target uses (``"midas_target"``; PSMNet: the 4th item of its tuple), what the target is
@@ -8,7 +10,7 @@ occlusion apply to the student's images only) and the window the training crop w
 In the training step, before the student's forward, :func:`online_target` normalises the images
 like the upstream loaders (ImageNet mean and std), runs the frozen members of
 :func:`build_online` on a window around each crop (:class:`~midas_loss.OnlineTarget`) and builds
-the target of the crop's label, on the label's device.
+the target of the crop's label (its target module's), on the label's device.
 
 Under ``nn.DataParallel`` the target is built once, on the output device, for the whole batch
 (its rows then go to each replica, as a cached target's do); under DDP every process builds its
@@ -24,6 +26,8 @@ from typing import Any
 import numpy as np
 import torch
 from torch import Tensor
+
+from torch import nn
 
 from ..core.checks import check_choice, check_number
 from ..io.images import IMAGENET_MEAN, IMAGENET_STD
@@ -99,7 +103,9 @@ def online_options(args: Any) -> dict[str, Any]:
     return out
 
 
-def build_online(spec: str, *, maxdisp: int, preset: str = "paper", **kwargs: Any) -> OnlineTarget:
+def build_online(
+    spec: str, *, maxdisp: int, preset: str = "paper", target: nn.Module | None = None, **kwargs: Any
+) -> OnlineTarget:
     """The :class:`~midas_loss.OnlineTarget` of ``--midas-online SPEC``.
 
     Args:
@@ -108,14 +114,19 @@ def build_online(spec: str, *, maxdisp: int, preset: str = "paper", **kwargs: An
             the adapters' members load their checkpoints with ``weights_only=True``.
         maxdisp: The student's D (``--maxdisp``); members of another D are refused when they
             first run.
-        preset: ``--preset`` (the target's construction and the loss's valid-pixel rule).
+        preset: ``--preset`` (the construction of the default target and the loss's
+            valid-pixel rule).
+        target: The target module (:func:`~midas_loss.adapters.baselines.loss_target`; None:
+            ``MidasTarget(preset=preset)``).
         **kwargs: Passed to :class:`~midas_loss.OnlineTarget` (``margin``, ``pad_to``,
             ``precision``).
 
     Raises:
         ValueError, TypeError: A spec that does not resolve to members (see ``load_ensemble``).
     """
-    return OnlineTarget(load_ensemble(spec), num_bins=maxdisp, target=MidasTarget(preset=preset), **kwargs)  # type: ignore[arg-type]
+    if target is None:
+        target = MidasTarget(preset=preset)
+    return OnlineTarget(load_ensemble(spec), num_bins=maxdisp, target=target, **kwargs)  # type: ignore[arg-type]
 
 
 def _normalised(images: Tensor, device: torch.device) -> Tensor:
@@ -137,7 +148,7 @@ def online_target(online: OnlineTarget, batch: Mapping[str, Tensor], disp: Tenso
         disp: The label of the crops the student sees.
 
     Returns:
-        The target parameters, on ``disp``'s device.
+        The target (parameters, or dense for a dense target module), on ``disp``'s device.
 
     Raises:
         ValueError: Missing entries, or crops that do not fit ``disp`` (see ``OnlineTarget``).
@@ -145,7 +156,7 @@ def online_target(online: OnlineTarget, batch: Mapping[str, Tensor], disp: Tenso
     Shape:
         - batch["left"], batch["right"]: (B, H, W, 3) uint8; batch["crop"]: (B, 4)
         - disp: (B, h, w) or (B, 1, h, w)
-        - output: (B, K, 3, h, w)
+        - output: (B, K, 3, h, w), or (B, D, h, w) for a dense target
     """
     missing = [k for k in ONLINE_KEYS if k not in batch]
     if missing:

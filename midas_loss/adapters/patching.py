@@ -332,7 +332,9 @@ def _check_command(args: argparse.Namespace) -> int:
         REPOSITORIES[args.repo].samples, os.path.abspath(args.path), datapath=args.datapath,
         trainlist=args.trainlist,
     )
-    report = check_cache(args.midas_cache, disparities, root=root, maxdisp=args.maxdisp, preset=args.preset)
+    report = check_cache(
+        args.midas_cache, disparities, root=root, maxdisp=args.maxdisp, preset=args.preset, target="midas"
+    )
     print("\n".join(report.lines()))
     return 2 if report.problems() else 0
 

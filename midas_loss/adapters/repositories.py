@@ -23,6 +23,7 @@ from .capture import VolumeCapture, capture_volumes
 from .compat import Undo, no_cuda, warp_with
 from .heads import GWCNET_LAYOUT, PCWNET_LAYOUT, PSMNET_LAYOUT, HeadLayout
 from .member import MemberCompat, UpstreamMember
+from .baselines import ONLINE_LOSSES, loss_target
 from .online import build_online, online_options
 from .startup import ErrorHandler, argument_problems, check_run_cache, report_error
 from .training import TrainingAdapter
@@ -31,9 +32,10 @@ from .upstream import import_upstream, load_weights, resolve_module, upstream_pa
 __all__ = ["REPOSITORIES", "Repository"]
 
 _COMMON_FLAGS = (
-    "--loss {smoothl1,midas,laplacian}  training loss (default smoothl1 = upstream, unchanged)",
+    "--loss {smoothl1,midas,laplacian,adl,distill}  training loss (default smoothl1 = upstream, unchanged)",
     "--midas-cache DIR                  cached targets of `midas-loss generate --root DATAPATH --out DIR`",
     "--midas-online ENSEMBLE_SPEC       build the targets in the training step (file.py:fn, as generate --ensemble)",
+    "--distill-method {kd,average,entropy,confidence}  --loss distill: how the members' distributions are fused",
     "--midas-online-margin PX           the members' window around each crop (default 16)",
     "--midas-online-precision {fp32,bf16,fp16}  the members' autocast (default fp32)",
     "--midas-online-target-batch N      samples per target call (default: the batch)",
@@ -184,16 +186,24 @@ class Repository:
         layout with residual outputs, ``midas_no_finetune`` drops their smooth-L1 terms; with
         ``midas_online``, the ensemble spec, the members are loaded here and build the targets
         in the training step, :func:`~midas_loss.adapters.online.build_online` with
-        ``maxdisp``).
+        ``maxdisp``; the target of ``--loss adl`` and ``--loss distill --distill-method`` is
+        :func:`~midas_loss.adapters.baselines.loss_target`'s).
 
         Raises:
-            ValueError: An ensemble spec that does not resolve to members (handed to ``error``
-                first, e.g. ``parser.error``).
+            ValueError: An ensemble spec that does not resolve to members, or ``--loss distill``
+                without members or a method (handed to ``error`` first, e.g. ``parser.error``).
         """
         layout = self.layout
         drop = bool(layout.residual) and bool(getattr(args, "midas_no_finetune", False))
         preset = getattr(args, "preset", None) or "paper"
-        spec = getattr(args, "midas_online", None) if args.loss == "midas" else None
+        spec = getattr(args, "midas_online", None) if args.loss in ONLINE_LOSSES else None
+        if args.loss == "distill" and not spec:
+            report_error("--loss distill: expected --midas-online ENSEMBLE_SPEC (the members build "
+                         "the dense targets in the training step), got no --midas-online", error)
+        try:
+            target = loss_target(args)
+        except ValueError as e:
+            report_error(str(e), error)
         online = None
         if spec:
             try:
@@ -201,13 +211,14 @@ class Repository:
             except ValueError as e:
                 report_error(str(e), error)
             try:
-                online = build_online(spec, maxdisp=int(args.maxdisp), preset=preset, **options)
+                online = build_online(spec, maxdisp=int(args.maxdisp), target=target, **options)
             except (ValueError, TypeError) as e:
                 report_error(f"--midas-online: {e}", error)
         return TrainingAdapter(
             model, layout, self.resolve(module), self.regression, self.kind,
             loss=args.loss, estimator=args.estimator, preset=preset,
             from_logits=getattr(args, "midas_logits", False), residual=not drop, online=online,
+            label_target=target if args.loss == "adl" else None,
         )
 
     def member(

@@ -10,9 +10,11 @@ from torch import Tensor, nn
 
 from ..core.checks import check_choice
 from ..estimators import dme
+from ..family import target_kind
 from ..online import OnlineTarget
+from .baselines import ONLINE_LOSSES, baseline_target
 from .capture import capture_volumes
-from .heads import HeadLayout
+from .heads import LOSSES, HeadLayout
 from .loss import AdapterLoss
 from .online import online_target
 
@@ -42,6 +44,32 @@ def check_network(model: nn.Module, module: types.ModuleType, name: str) -> None
         )
 
 
+def _check_builders(loss: str, online: OnlineTarget | None, label: nn.Module | None) -> None:
+    """Refuse target builders the loss does not use, or of the wrong kind."""
+    if online is not None and not isinstance(online, OnlineTarget):
+        raise TypeError(f"online: expected an OnlineTarget, got {type(online).__name__}")
+    if online is not None and loss not in ONLINE_LOSSES:
+        raise ValueError(
+            f"online: only loss='midas' and loss='distill' use an online target, got loss={loss!r}"
+        )
+    if online is None and loss == "distill":
+        raise ValueError(
+            "online: loss='distill' needs the OnlineTarget of the members (dense targets are built "
+            "in the training step, never cached), got None"
+        )
+    if online is not None:
+        want, kind = ("dense" if loss == "distill" else "params"), target_kind(online.target)
+        if kind != want:
+            raise ValueError(
+                f"online: loss={loss!r} trains on {want} targets, got an OnlineTarget building "
+                f"{kind} targets ({type(online.target).__name__})"
+            )
+    if label is not None:
+        if loss != "adl":
+            raise ValueError(f"label_target: only loss='adl' builds its target from the label, got loss={loss!r}")
+        baseline_target(loss, label, 1)
+
+
 class TrainingAdapter:
     """What a patched upstream training script holds: the capture, the loss and the estimator.
 
@@ -50,12 +78,17 @@ class TrainingAdapter:
         layout: Its :class:`~midas_loss.adapters.heads.HeadLayout`.
         module, name, kind: Where its regression is looked up (see
             :func:`~midas_loss.adapters.capture.capture_volumes`).
-        loss: ``"smoothl1"`` (nothing to do), ``"midas"`` or ``"laplacian"``.
+        loss: ``"smoothl1"`` (nothing to do), ``"midas"``, ``"laplacian"``, ``"adl"`` (ADL's
+            target built from the label in the loss) or ``"distill"`` (dense targets of the
+            members, ``online`` required); see :mod:`~midas_loss.adapters.baselines`.
         estimator: ``"soft_argmin"`` (upstream) or ``"dme"`` for evaluation.
         preset, scale, residual, from_logits, verify: as in
             :class:`~midas_loss.adapters.loss.AdapterLoss`.
         online: ``--midas-online``: the target builder of the training step (``loss="midas"``
-            only; see :mod:`~midas_loss.adapters.online`); None reads cached targets.
+            with a parameter target, ``loss="distill"`` with a dense one; see
+            :mod:`~midas_loss.adapters.online`); None reads cached targets (``"midas"``).
+        label_target: ``loss="adl"``: the module building the target from the label (None:
+            ``ADLTarget(num_bins=D)``, the release's settings).
     """
 
     def __init__(
@@ -74,15 +107,14 @@ class TrainingAdapter:
         from_logits: bool = False,
         verify: bool = False,
         online: OnlineTarget | None = None,
+        label_target: nn.Module | None = None,
     ) -> None:
-        check_choice("loss", loss, ("smoothl1", "midas", "laplacian"))
+        check_choice("loss", loss, ("smoothl1", *LOSSES))
         check_choice("estimator", estimator, ESTIMATORS)
         check_network(model, module, name)
-        if online is not None and loss != "midas":
-            raise ValueError(f"online: only loss='midas' uses an online target, got loss={loss!r}")
-        if online is not None and not isinstance(online, OnlineTarget):
-            raise TypeError(f"online: expected an OnlineTarget, got {type(online).__name__}")
+        _check_builders(loss, online, label_target)
         self.online = online
+        self.label_target = label_target
         self.layout = layout
         self.loss_name = loss
         self.estimator = estimator
@@ -90,10 +122,12 @@ class TrainingAdapter:
             model, module, name, kind=kind,  # type: ignore[arg-type]
             when="always" if estimator == "dme" else "grad", logits=from_logits,
         )
+        builder = online.target if online is not None and loss == "distill" else label_target
         self.head = (
             AdapterLoss(
                 layout, self.capture, loss=loss, from_logits=from_logits,  # type: ignore[arg-type]
                 preset=preset, scale=scale, residual=residual, verify=verify,
+                target_module=builder,
             )
             if loss != "smoothl1"
             else None
@@ -103,14 +137,16 @@ class TrainingAdapter:
         """The target of a training step: a cached one as it is; with ``--midas-online``, the one
         the members build now from the dataset's :func:`~midas_loss.adapters.online.online_sample`
         entries (call it before the student's forward: the members' memory is freed before the
-        student's activations are held).
+        student's activations are held). ``loss="adl"`` needs nothing here: :meth:`loss` builds
+        ADL's target from the label (``target`` None).
 
         Args:
             target: The batch's ``"midas_target"`` entry (PSMNet: its 4th item), or None.
             disp: The label of the crops the student sees, on the training device.
 
         Returns:
-            (B, K, 3, H, W) on ``disp``'s device (online), ``target`` itself otherwise.
+            Online: MIDAS's parameters (B, K, 3, H, W) or, for ``loss="distill"``, the dense
+            target (B, D, H, W), on ``disp``'s device; ``target`` itself otherwise.
 
         Raises:
             ValueError: Online entries without ``--midas-online`` or the other way round.
@@ -146,9 +182,11 @@ class TrainingAdapter:
         Shape:
             - outputs: sequence of (B, H, W)
             - disp, mask: (B, H, W)
-            - target: (B, K, 3, H, W), best left on the CPU (copied to each replica's device);
-              with ``--midas-online`` also the dataset's entries (built here when
-              :meth:`target` was not called before the forward)
+            - target: (B, K, 3, H, W) or, for ``loss="distill"``, (B, D, H, W), best left on
+              the CPU (copied to each replica's device); with ``--midas-online`` also the
+              dataset's entries (built here when :meth:`target` was not called before the
+              forward); ``loss="adl"``: None (each replica builds ADL's target from its rows
+              of ``disp``)
             - output: scalar
         """
         if self.head is None:
