@@ -63,6 +63,84 @@ def test_online_config_keys() -> None:
         midas_config({"ONLINE_ENSEMBLE": "e.py:m", "ONLINE_PRECISION": "x"})
 
 
+def test_target_config_keys() -> None:
+    """MIDAS.TARGET and where each target comes from; the distillation keys."""
+    cfg = midas_config({"CACHE_DIR": "/c"})
+    assert cfg is not None and (cfg.target, cfg.source, cfg.distillation) == ("midas", "cache", False)
+    adl = midas_config({"target": "adl", "HEAD_WEIGHTS": [1, 1, 1], "ESTIMATOR": "dme"})
+    assert adl is not None and (adl.target, adl.source, adl.cache_dir, adl.online_ensemble) == ("adl", "label", None, None)
+    for method in ("kd", "average", "entropy", "confidence"):
+        c = midas_config({"TARGET": method, "ONLINE_ENSEMBLE": "e.py:m", "ONLINE_TARGET_BATCH": 1})
+        assert c is not None and (c.target, c.source, c.distillation) == (method, "online", True)
+        assert (c.distill_member, c.distill_temperature, c.distill_label_scale, c.online_target_batch) == (0, 1.0, 0.8, 1)
+    kd = midas_config({"TARGET": "kd", "ONLINE_ENSEMBLE": "e.py:m", "DISTILL_MEMBER": 2})
+    entropy = midas_config({"TARGET": "entropy", "ONLINE_ENSEMBLE": "e.py:m", "DISTILL_TEMPERATURE": 2})
+    confidence = midas_config({"TARGET": "confidence", "ONLINE_ENSEMBLE": "e.py:m", "distill_label_scale": 1.5})
+    assert kd is not None and entropy is not None and confidence is not None
+    assert (kd.distill_member, entropy.distill_temperature, confidence.distill_label_scale) == (2, 2.0, 1.5)
+    from midas_loss.openstereo.targets import target_module
+
+    assert target_module(kd, 8).hparams == {"target": "kd", "member": 2}
+    assert target_module(entropy, 8).hparams == {"target": "entropy", "temperature": 2.0}
+    assert target_module(confidence, 8).hparams == {"target": "confidence", "label_scale": 1.5}
+    assert target_module(midas_config({"TARGET": "adl"}), 8).num_bins == 8  # type: ignore[arg-type]
+    online_midas = midas_config({"TARGET": "midas", "ONLINE_ENSEMBLE": "e.py:m", "PRESET": "official"})
+    assert online_midas is not None and online_midas.source == "online"
+
+
+@pytest.mark.parametrize(("section", "message"), [
+    ({"TARGET": "mixture", "CACHE_DIR": "/c"},
+     r"MIDAS.TARGET: expected one of 'midas', 'adl', 'kd', 'average', 'entropy', 'confidence', got 'mixture'"),
+    ({"TARGET": "adl", "CACHE_DIR": "/c"},
+     r"MIDAS.CACHE_DIR: expected none with MIDAS.TARGET adl \(ADL's target is built from each crop's label in "
+     r"the loss, like the ADL release: no cache, no ensemble\), got '/c'"),
+    ({"TARGET": "adl", "ONLINE_ENSEMBLE": "e.py:m"},
+     r"MIDAS.ONLINE_ENSEMBLE: expected none with MIDAS.TARGET adl .* got 'e.py:m'"),
+    ({"TARGET": "adl", "PRESET": "official"},
+     r"MIDAS.PRESET: expected 'paper' with MIDAS.TARGET adl .* got 'official'"),
+    ({"TARGET": "adl", "ONLINE_MARGIN": 4},
+     r"MIDAS.ONLINE_MARGIN: expected only with MIDAS.ONLINE_ENSEMBLE, got it with MIDAS.TARGET adl, which runs no member"),
+    ({"TARGET": "adl", "NUM_SLOTS": 9},
+     r"MIDAS.NUM_SLOTS: expected only with MIDAS.TARGET midas .* got 9 with MIDAS.TARGET adl, whose target has a "
+     r"fixed number of slots"),
+    ({"TARGET": "kd", "CACHE_DIR": "/c"},
+     r"MIDAS.CACHE_DIR: expected none with MIDAS.TARGET kd \(a dense distillation target, about 0.4 GB per "
+     r"SceneFlow image in float32, has no cache\); give MIDAS.ONLINE_ENSEMBLE, .* got CACHE_DIR '/c'"),
+    ({"TARGET": "average"},
+     r"MIDAS.ONLINE_ENSEMBLE: expected the ensemble spec of the members MIDAS.TARGET average distils .* got none"),
+    ({"TARGET": "entropy", "CACHE_DIR": "/c", "ONLINE_ENSEMBLE": "e.py:m"},
+     r"MIDAS: expected one of CACHE_DIR .* got both"),
+    ({"TARGET": "confidence", "ONLINE_ENSEMBLE": "e.py"}, r"MIDAS.ONLINE_ENSEMBLE: expected an ensemble spec"),
+    ({"TARGET": "confidence", "ONLINE_ENSEMBLE": "e.py:m", "PRESET": "official"},
+     r"MIDAS.PRESET: expected 'paper' with MIDAS.TARGET confidence .* got 'official'"),
+    ({"TARGET": "average", "ONLINE_ENSEMBLE": "e.py:m", "NUM_SLOTS": 4},
+     r"MIDAS.NUM_SLOTS: expected only with MIDAS.TARGET midas .* got 4 with MIDAS.TARGET average, whose target has "
+     r"no slots"),
+    ({"TARGET": "average", "ONLINE_ENSEMBLE": "e.py:m", "DISTILL_MEMBER": 1},
+     r"MIDAS.DISTILL_MEMBER: expected only with MIDAS.TARGET kd \(the index of the one member it distils\), "
+     r"got 1 with MIDAS.TARGET average"),
+    ({"CACHE_DIR": "/c", "DISTILL_MEMBER": 0},
+     r"MIDAS.DISTILL_MEMBER: expected only with MIDAS.TARGET kd .* got 0 with MIDAS.TARGET midas"),
+    ({"TARGET": "adl", "DISTILL_TEMPERATURE": 2.0},
+     r"MIDAS.DISTILL_TEMPERATURE: expected only with MIDAS.TARGET entropy \(the temperature of its softmax over "
+     r"the members' negative entropies\), got 2.0 with MIDAS.TARGET adl"),
+    ({"TARGET": "kd", "ONLINE_ENSEMBLE": "e.py:m", "DISTILL_TEMPERATURE": 2.0},
+     r"MIDAS.DISTILL_TEMPERATURE: expected only with MIDAS.TARGET entropy .* with MIDAS.TARGET kd"),
+    ({"TARGET": "average", "ONLINE_ENSEMBLE": "e.py:m", "DISTILL_LABEL_SCALE": 1.0},
+     r"MIDAS.DISTILL_LABEL_SCALE: expected only with MIDAS.TARGET confidence \(the Laplace scale of the label "
+     r"distribution .*\), got 1.0 with MIDAS.TARGET average"),
+    ({"TARGET": "confidence", "ONLINE_ENSEMBLE": "e.py:m", "DISTILL_LABEL_SCALE": -1.0},
+     r"MIDAS.DISTILL_LABEL_SCALE: expected a value > 0.0, got -1.0"),
+    ({"TARGET": "kd", "ONLINE_ENSEMBLE": "e.py:m", "DISTILL_MEMBER": -1}, r"MIDAS.DISTILL_MEMBER: expected .*-1"),
+    ({"TARGET": "kd", "ONLINE_ENSEMBLE": "e.py:m", "DISTILL_MEMBER": 0.5}, r"MIDAS.DISTILL_MEMBER: expected .*0.5"),
+    ({"TARGET": "entropy", "ONLINE_ENSEMBLE": "e.py:m", "DISTILL_TEMPERATURE": 0},
+     r"MIDAS.DISTILL_TEMPERATURE: expected .*, got 0"),
+])
+def test_target_config_refusals(section: dict, message: str) -> None:
+    with pytest.raises((ValueError, TypeError), match=message):  # TypeError: a number of the wrong type
+        midas_config(section)
+
+
 def test_input_map_undoes_the_configs_normalisation() -> None:
     from midas_loss.io.images import image_to_tensor
     from midas_loss.openstereo.online import input_map
@@ -168,6 +246,83 @@ def test_igev_loss_keeps_the_gru_terms_and_pools_the_target() -> None:
         MidasLoss(spec, midas_config({"CACHE_DIR": "/c", "PRESET": "official"}), 16, upstream)
     with pytest.raises(ValueError, match=r"MIDAS.HEAD_WEIGHTS: expected 1 weights for IGEV"):
         MidasLoss(spec, midas_config({"CACHE_DIR": "/c", "HEAD_WEIGHTS": [1, 1]}), 16, upstream)
+
+
+def test_adl_loss_is_built_from_the_label() -> None:
+    """MIDAS.TARGET adl: the loss builds ADL's target from the batch's label and trains it with
+    MixtureLaplacianCE(normalize=False); IGEV's coarse head gets it rendered that way, pooled."""
+    from midas_loss import ADLTarget, DistributionCE, MixtureLaplacianCE, adl_target, downsample_target, render_mixture
+
+    spec = MODELS["GwcNet"]
+    disp, _ = _batch()
+    disp[0, :, 1:7] = 0.0  # sparse: columns 0 and 7 have no other valid label in their (reflect-padded) window
+    loss_fn = MidasLoss(spec, midas_config({"TARGET": "adl"}), 16, upstream=lambda p, d: pytest.fail("no kept terms"))
+    assert isinstance(loss_fn.target, ADLTarget) and loss_fn.online is None
+    logits = [torch.randn(2, 16, 8, 8, requires_grad=True) for _ in range(4)]
+    loss, _ = loss_fn({LOGITS_KEY: logits, "disp_preds": [disp] * 4}, {"disp": disp})
+    mask = (disp > 0) & (disp < 16)
+    want = adl_target(disp, 16)
+    torch.testing.assert_close(want[0, :, 0][:, :, [0, 7]].sum(0), torch.full((8, 2), 0.8))  # the release's 0.8
+    ref = MixtureLaplacianCE(16, weights=spec.weights, from_logits=True, normalize=False)(logits, want, disp, mask)
+    assert float(loss.detach()) == pytest.approx(float(ref.detach()), rel=1e-6)
+    normalized = MixtureLaplacianCE(16, weights=spec.weights, from_logits=True)(logits, want, disp, mask)
+    assert abs(float(normalized.detach()) - float(ref.detach())) > 1e-3  # the release's weights: not divided by their sum
+    loss.backward()
+    assert all(lg.grad is not None and lg.grad.abs().sum() > 0 for lg in logits)
+
+    igev = MidasLoss(MODELS["IGEV"], midas_config({"TARGET": "adl"}), 16,
+                     upstream=lambda p, d: (p["init_disp"].sum() * 0, {}))
+    disp16, _ = _batch(h=16, w=16)
+    coarse_logits = torch.randn(2, 4, 4, 4)
+    init = torch.rand(2, 1, 16, 16)
+    loss, _ = igev({LOGITS_KEY: [coarse_logits], "init_disp": init, "disp_preds": [init]}, {"disp": disp16})
+    mask16 = (disp16 > 0) & (disp16 < 16)
+    dense = render_mixture(adl_target(disp16, 16), 16, normalize=False)
+    coarse = downsample_target(dense, 16, valid_mask=mask16)
+    ref = DistributionCE(4, from_logits=True)(coarse_logits, coarse)
+    assert float(loss) == pytest.approx(float(ref), rel=1e-5)
+
+
+class _DenseTargets:
+    """What OnlineTargets gives the loss with a distillation target: its construction and the
+    batch's dense target (here from fixed member volumes)."""
+
+    def __init__(self, method: str, volumes: list[torch.Tensor]) -> None:
+        from midas_loss import DistillationTarget
+
+        self.target = DistillationTarget(method)
+        self.volumes = volumes
+
+    def __call__(self, input_data: dict) -> torch.Tensor:
+        return self.target(self.volumes, input_data["disp"])
+
+
+@pytest.mark.parametrize("method", ["kd", "average", "entropy", "confidence"])
+def test_distillation_loss_is_distribution_ce(method: str) -> None:
+    from midas_loss import DistributionCE
+
+    spec = MODELS["GwcNet"]
+    disp, _ = _batch()
+    g = torch.Generator().manual_seed(1)
+    volumes = [torch.softmax(torch.randn(2, 16, 8, 8, generator=g) * 2, 1) for _ in range(3)]
+    cfg = midas_config({"TARGET": method, "ONLINE_ENSEMBLE": "e.py:m"})
+    with pytest.raises(ValueError, match=r"online: expected the builder of MIDAS.ONLINE_ENSEMBLE's targets, got None"):
+        MidasLoss(spec, cfg, 16, upstream=None)  # type: ignore[arg-type]
+    built = _DenseTargets(method, volumes)
+    loss_fn = MidasLoss(spec, cfg, 16, upstream=None, online=built)  # type: ignore[arg-type]
+    assert loss_fn.target is built.target and isinstance(loss_fn.criterion, DistributionCE)
+    logits = [torch.randn(2, 16, 8, 8, requires_grad=True) for _ in range(4)]
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        loss, info = loss_fn({LOGITS_KEY: [lg.bfloat16() for lg in logits], "disp_preds": [disp] * 4}, {"disp": disp})
+    assert loss.dtype == torch.float32
+    dense = built({"disp": disp})
+    assert dense.shape == (2, 16, 8, 8)
+    ref = DistributionCE(16, weights=spec.weights, from_logits=True)(
+        [lg.detach().bfloat16().float() for lg in logits], dense, disp, (disp > 0) & (disp < 16))
+    assert float(loss.detach()) == pytest.approx(float(ref), rel=1e-5)
+    assert info["scalar/train/loss_midas"] == pytest.approx(float(loss.detach()), rel=1e-6)
+    loss.backward()
+    assert all(torch.isfinite(lg.grad).all() and lg.grad.abs().sum() > 0 for lg in logits)
 
 
 def test_loss_refuses_a_forward_without_heads() -> None:

@@ -156,14 +156,20 @@ def test_self_test_fails_loudly_on_another_layout(tree: Path, data: dict[str, Pa
     assert self_test(model, MODELS["GwcNet"], D, (16, 32), "cpu") == [(1, D, 16, 32)] * 4
 
 
-@pytest.mark.parametrize("targets", ["cache", "online"])
+@pytest.mark.parametrize("targets", ["cache", "online", "adl", "average"])
 def test_ddp_sees_every_parameter_used(tree: Path, data: dict[str, Path], tmp_path: Path, targets: str) -> None:
     """IGEV with MIDAS drops the smooth-L1 of the upsampled initial disparity; DDP without
     find_unused_parameters must still run two steps (online: the rank holds the members, which
-    DDP does not see)."""
+    DDP does not see), also with the baselines' targets brought to the quarter grid (ADL's from
+    the label, a dense distillation target from the members)."""
     import torch.distributed as dist
 
-    midas = _midas(data) if targets == "cache" else {"ONLINE_ENSEMBLE": T.fake_ensemble(data, tmp_path, D)}
+    midas = {
+        "cache": lambda: _midas(data),
+        "online": lambda: {"ONLINE_ENSEMBLE": T.fake_ensemble(data, tmp_path, D)},
+        "adl": lambda: {"TARGET": "adl"},
+        "average": lambda: {"TARGET": "average", "ONLINE_ENSEMBLE": T.fake_ensemble(data, tmp_path, D)},
+    }[targets]()
     dist.init_process_group("gloo", init_method=f"file://{tmp_path / 'pg'}", rank=0, world_size=1)
     try:
         trainer = _trainer(data, "IGEV", midas, dist=True, model={"FIND_UNUSED_PARAMETERS": False})
@@ -172,7 +178,7 @@ def test_ddp_sees_every_parameter_used(tree: Path, data: dict[str, Path], tmp_pa
         trainer.train_loader = [next(iter(trainer.train_loader))] * 2
         trainer.train_sampler = types.SimpleNamespace(set_epoch=lambda e: None)
         trainer.train(0)
-        if targets == "online":
+        if targets in ("online", "average"):
             members = trainer.model.module.get_loss.online.online.members
             assert not any(p.requires_grad or p.grad is not None for p in members.parameters())
             assert not any(k.startswith("members") for k in trainer.model.state_dict())

@@ -171,6 +171,9 @@ def test_online_targets_cut_each_samples_window(monkeypatch: pytest.MonkeyPatch)
     assert cfg is not None
     targets = OnlineTargets.__new__(OnlineTargets)
     targets.config, targets.online = cfg, Fake()
+    from midas_loss import MidasTarget
+
+    targets.target = MidasTarget()
     targets.scale, targets.shift = torch.ones(1, 3, 1, 1), torch.zeros(1, 3, 1, 1)
     batch = {"left": torch.zeros(2, 3, 4, 6), "right": torch.zeros(2, 3, 4, 6), "disp": torch.zeros(2, 4, 6),
              CLEAN_LEFT: torch.zeros(2, 3, 10, 18), CLEAN_RIGHT: torch.zeros(2, 3, 10, 18),

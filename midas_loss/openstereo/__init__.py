@@ -15,6 +15,8 @@ quarter-resolution initial distribution against the target brought to that grid)
 * :mod:`~midas_loss.openstereo.models`: the supported models and where their heads are.
 * :mod:`~midas_loss.openstereo.capture`: head capture returned in the output, DME, self-test.
 * :mod:`~midas_loss.openstereo.loss`: the loss that replaces ``get_loss``.
+* :mod:`~midas_loss.openstereo.targets`: ``MIDAS.TARGET``, the target (MIDAS or one of the
+  paper's baselines: ADL from the label, the distillation targets from the members).
 * :mod:`~midas_loss.openstereo.data`: the SceneFlow data set with cached targets.
 * :mod:`~midas_loss.openstereo.online`: targets built in the training step
   (``MIDAS: ONLINE_ENSEMBLE``), the un-jittered copy the members see.

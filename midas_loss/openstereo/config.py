@@ -20,6 +20,18 @@ or, instead of ``CACHE_DIR``, targets built in the training step (docs/online.md
         ONLINE_MARGIN: 16                        # the window's margin, pixels
         ONLINE_TARGET_BATCH: 2                   # samples per target call (default: the batch)
 
+The paper's baselines (``TARGET``, default ``midas``)::
+
+    MIDAS:
+        TARGET: adl                              # ADL's target from each crop's label: no cache, no ensemble
+
+    MIDAS:
+        TARGET: kd                               # kd | average | entropy | confidence: dense
+        ONLINE_ENSEMBLE: ensemble.py:members     # distillation, built in the training step only
+        DISTILL_MEMBER: 0                        # kd only: the teacher's index in the ensemble
+        DISTILL_TEMPERATURE: 1.0                 # entropy only: its softmax's temperature
+        DISTILL_LABEL_SCALE: 0.8                 # confidence only: the label distribution's b
+
 Without the section, training is upstream's.
 """
 
@@ -31,12 +43,17 @@ from collections.abc import Mapping
 from typing import Any, Literal
 
 from ..core.checks import check_choice, check_number
+from ..distillation import DISTILLATION_METHODS
+from ..family import TARGET_NAMES
 from ..offline.inference import PRECISIONS
 from ..presets import PRESETS
 
-__all__ = ["ESTIMATORS", "NORMALIZATIONS", "MidasConfig", "attr_dict", "midas_config"]
+__all__ = ["ESTIMATORS", "NORMALIZATIONS", "MidasConfig", "TargetSource", "attr_dict", "midas_config"]
 
 Estimator = Literal["dme", "soft_argmin"]
+#: Where a training batch's target comes from: the cache, the members in the training step, or
+#: the label alone (ADL).
+TargetSource = Literal["cache", "online", "label"]
 #: The ``ESTIMATOR`` choices.
 ESTIMATORS: tuple[str, ...] = ("dme", "soft_argmin")
 #: The ``ONLINE_NORMALIZE`` choices (what ``midas-loss generate --normalize`` feeds members).
@@ -44,8 +61,15 @@ NORMALIZATIONS: tuple[str, ...] = ("imagenet", "unit")
 _KEYS = (
     "CACHE_DIR", "ONLINE_ENSEMBLE", "ONLINE_PRECISION", "ONLINE_NORMALIZE", "ONLINE_WINDOWS", "ONLINE_MARGIN",
     "ONLINE_TARGET_BATCH", "PRESET", "HEAD_WEIGHTS",
-    "ESTIMATOR", "NUM_SLOTS", "SELF_TEST_SIZE",
+    "ESTIMATOR", "NUM_SLOTS", "SELF_TEST_SIZE", "TARGET", "DISTILL_MEMBER", "DISTILL_TEMPERATURE",
+    "DISTILL_LABEL_SCALE",
 )
+#: The options of one distillation method each: key -> (the method, what the key is).
+_DISTILL_KEYS: dict[str, tuple[str, str]] = {
+    "DISTILL_MEMBER": ("kd", "the index of the one member it distils"),
+    "DISTILL_TEMPERATURE": ("entropy", "the temperature of its softmax over the members' negative entropies"),
+    "DISTILL_LABEL_SCALE": ("confidence", "the Laplace scale of the label distribution it scores the members on"),
+}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -54,10 +78,19 @@ class MidasConfig:
 
     Attributes:
         cache_dir: Folder of the target cache (``midas-loss generate --out``), mirroring the
-            data set's disparity paths relative to its ``DATA_PATH``; None with online targets.
+            data set's disparity paths relative to its ``DATA_PATH``; None with online targets
+            and with ``target="adl"``.
         online_ensemble: Ensemble spec (``path/file.py:fn`` or ``module:fn``, as
             :func:`midas_loss.offline.ensemble.load_ensemble` resolves) whose members build the
-            targets in the training step; None with a cache. Exactly one of the two is set.
+            targets in the training step; None with a cache and with ``target="adl"``. For
+            ``midas`` exactly one of the two is set; distillation targets need this one; ADL
+            neither.
+        target: The target (:data:`midas_loss.TARGET_NAMES`): ``midas`` (the paper's),
+            ``adl`` (ADL's multi-modal ground truth, built from each crop's label in the loss)
+            or one of :data:`midas_loss.DISTILLATION_METHODS` (dense, from the members).
+        distill_member: ``kd``'s teacher, an index into the ensemble's members.
+        distill_temperature: ``entropy``'s temperature (:class:`midas_loss.DistillationTarget`).
+        distill_label_scale: ``confidence``'s Laplace scale of the label distribution.
         online_precision: The members' autocast with online targets (``fp32``: none).
         online_normalize: The members' input with online targets: ``imagenet`` (the default of
             ``midas-loss generate``) or ``unit`` (RGB in [0, 1]).
@@ -89,11 +122,28 @@ class MidasConfig:
     online_windows: bool = True
     online_margin: int = 16
     online_target_batch: int | None = None
+    target: str = "midas"
+    distill_member: int = 0
+    distill_temperature: float = 1.0
+    distill_label_scale: float = 0.8
 
     @property
     def online(self) -> bool:
         """Targets built in the training step (``ONLINE_ENSEMBLE``) rather than read."""
         return self.online_ensemble is not None
+
+    @property
+    def source(self) -> TargetSource:
+        """Where the training targets come from: ``"cache"``, ``"online"`` (the members in the
+        training step) or ``"label"`` (ADL: the crop's label alone)."""
+        if self.online_ensemble is not None:
+            return "online"
+        return "cache" if self.cache_dir is not None else "label"
+
+    @property
+    def distillation(self) -> bool:
+        """A dense distillation target (``kd``, ``average``, ``entropy``, ``confidence``)."""
+        return self.target in DISTILLATION_METHODS
 
 
 def _pair(name: str, value: Any) -> tuple[int, int] | None:
@@ -106,29 +156,33 @@ def _pair(name: str, value: Any) -> tuple[int, int] | None:
     return h, w
 
 
-def midas_config(section: Mapping[str, Any] | None) -> MidasConfig | None:
-    """Parse a config's ``MIDAS:`` section (None or absent: None, upstream training).
-
-    Raises:
-        TypeError: The section is not a mapping, or a value has the wrong type.
-        ValueError: Unknown keys, neither or both of ``CACHE_DIR`` and ``ONLINE_ENSEMBLE``,
-            or a value out of its range; the message names the key (``MIDAS.KEY``), what was
-            expected and what was given.
-    """
-    if section is None:
-        return None
-    if not isinstance(section, Mapping):
-        raise TypeError(f"MIDAS: expected a mapping of settings, got {type(section).__name__}")
-    values = {str(k).upper(): v for k, v in section.items()}
-    unknown = sorted(set(values) - set(_KEYS))
-    if unknown:
-        raise ValueError(f"MIDAS: expected keys among {', '.join(_KEYS)}, got unknown {unknown}")
-    cache, online = values.get("CACHE_DIR"), values.get("ONLINE_ENSEMBLE")
+def _sources(target: str, cache: Any, online: Any) -> None:
+    """Refuse target sources that cannot give ``target`` (the messages name the keys)."""
     if cache is not None and online is not None:
         raise ValueError(
             "MIDAS: expected one of CACHE_DIR (targets read from the cache) and ONLINE_ENSEMBLE "
             f"(targets built in the training step), got both: {cache!r} and {online!r}"
         )
+    if target == "adl":
+        for key, value in (("CACHE_DIR", cache), ("ONLINE_ENSEMBLE", online)):
+            if value is not None:
+                raise ValueError(
+                    f"MIDAS.{key}: expected none with MIDAS.TARGET adl (ADL's target is built from each "
+                    f"crop's label in the loss, like the ADL release: no cache, no ensemble), got {value!r}"
+                )
+        return
+    if target in DISTILLATION_METHODS:
+        if cache is not None:
+            raise ValueError(
+                f"MIDAS.CACHE_DIR: expected none with MIDAS.TARGET {target} (a dense distillation target, "
+                "about 0.4 GB per SceneFlow image in float32, has no cache); give MIDAS.ONLINE_ENSEMBLE, "
+                f"whose members build it in the training step, got CACHE_DIR {cache!r}"
+            )
+        if online is None:
+            raise ValueError(
+                f"MIDAS.ONLINE_ENSEMBLE: expected the ensemble spec of the members MIDAS.TARGET {target} "
+                "distils (its dense target is built in the training step), got none"
+            )
     if online is not None:
         if not isinstance(online, str) or ":" not in online:
             raise ValueError(
@@ -139,9 +193,63 @@ def midas_config(section: Mapping[str, Any] | None) -> MidasConfig | None:
         raise ValueError(
             f"MIDAS.CACHE_DIR: expected the target cache folder (or MIDAS.ONLINE_ENSEMBLE), got {cache!r}"
         )
+
+
+def _baseline_keys(values: Mapping[str, Any], target: str, preset: str) -> tuple[int, float, float]:
+    """The keys that depend on ``MIDAS.TARGET``: ``(distill_member, distill_temperature,
+    distill_label_scale)``."""
+    if target != "midas" and preset != "paper":
+        raise ValueError(
+            f"MIDAS.PRESET: expected 'paper' with MIDAS.TARGET {target} (the 'official' preset is MIDAS's "
+            f"release: its label correction and valid-pixel rule apply to MIDAS targets only), got {preset!r}"
+        )
+    if target != "midas" and values.get("NUM_SLOTS") is not None:
+        what = "a fixed number of slots (its window)" if target == "adl" else "no slots (a dense distribution)"
+        raise ValueError(
+            f"MIDAS.NUM_SLOTS: expected only with MIDAS.TARGET midas (MIDAS targets differ in K), got "
+            f"{values['NUM_SLOTS']!r} with MIDAS.TARGET {target}, whose target has {what}"
+        )
+    for key, (method, what) in _DISTILL_KEYS.items():
+        if key in values and target != method:
+            raise ValueError(
+                f"MIDAS.{key}: expected only with MIDAS.TARGET {method} ({what}), got {values[key]!r} "
+                f"with MIDAS.TARGET {target}"
+            )
+    member = int(check_number("MIDAS.DISTILL_MEMBER", values.get("DISTILL_MEMBER", 0), minimum=0, integer=True))
+    temperature = float(check_number("MIDAS.DISTILL_TEMPERATURE", values.get("DISTILL_TEMPERATURE", 1.0),
+                                     minimum=0.0, strict_min=True))
+    label_scale = float(check_number("MIDAS.DISTILL_LABEL_SCALE", values.get("DISTILL_LABEL_SCALE", 0.8),
+                                     minimum=0.0, strict_min=True))
+    return member, temperature, label_scale
+
+
+def midas_config(section: Mapping[str, Any] | None) -> MidasConfig | None:
+    """Parse a config's ``MIDAS:`` section (None or absent: None, upstream training).
+
+    Raises:
+        TypeError: The section is not a mapping, or a value has the wrong type.
+        ValueError: Unknown keys; for ``TARGET: midas`` neither or both of ``CACHE_DIR`` and
+            ``ONLINE_ENSEMBLE``; for ``adl`` either of them; for a distillation target
+            ``CACHE_DIR`` or no ``ONLINE_ENSEMBLE``; ``PRESET: official`` or ``NUM_SLOTS``
+            with a baseline; a key of another target (``DISTILL_*``, ``ONLINE_*``); or a value
+            out of its range. The message names the key (``MIDAS.KEY``), what was expected and
+            what was given.
+    """
+    if section is None:
+        return None
+    if not isinstance(section, Mapping):
+        raise TypeError(f"MIDAS: expected a mapping of settings, got {type(section).__name__}")
+    values = {str(k).upper(): v for k, v in section.items()}
+    unknown = sorted(set(values) - set(_KEYS))
+    if unknown:
+        raise ValueError(f"MIDAS: expected keys among {', '.join(_KEYS)}, got unknown {unknown}")
+    target = str(check_choice("MIDAS.TARGET", values.get("TARGET", "midas"), TARGET_NAMES))
+    cache, online = values.get("CACHE_DIR"), values.get("ONLINE_ENSEMBLE")
+    _sources(target, cache, online)
     for key in ("ONLINE_PRECISION", "ONLINE_NORMALIZE", "ONLINE_WINDOWS", "ONLINE_MARGIN", "ONLINE_TARGET_BATCH"):
         if online is None and key in values:
-            raise ValueError(f"MIDAS.{key}: expected only with MIDAS.ONLINE_ENSEMBLE, got it with CACHE_DIR")
+            with_what = "CACHE_DIR" if cache is not None else f"MIDAS.TARGET {target}, which runs no member"
+            raise ValueError(f"MIDAS.{key}: expected only with MIDAS.ONLINE_ENSEMBLE, got it with {with_what}")
     precision = str(check_choice("MIDAS.ONLINE_PRECISION", values.get("ONLINE_PRECISION", "fp32"), PRECISIONS))
     normalize = str(check_choice("MIDAS.ONLINE_NORMALIZE", values.get("ONLINE_NORMALIZE", "imagenet"), NORMALIZATIONS))
     windows = values.get("ONLINE_WINDOWS", True)
@@ -152,6 +260,7 @@ def midas_config(section: Mapping[str, Any] | None) -> MidasConfig | None:
     if target_batch is not None:
         target_batch = int(check_number("MIDAS.ONLINE_TARGET_BATCH", target_batch, minimum=1, integer=True))
     preset = str(check_choice("MIDAS.PRESET", values.get("PRESET", "paper"), PRESETS))
+    member, temperature, label_scale = _baseline_keys(values, target, preset)
     estimator = str(check_choice("MIDAS.ESTIMATOR", values.get("ESTIMATOR", "soft_argmin"), ESTIMATORS))
     weights = values.get("HEAD_WEIGHTS")
     if weights is not None:
@@ -179,6 +288,10 @@ def midas_config(section: Mapping[str, Any] | None) -> MidasConfig | None:
         online_windows=windows,
         online_margin=margin,
         online_target_batch=target_batch,
+        target=target,
+        distill_member=member,
+        distill_temperature=temperature,
+        distill_label_scale=label_scale,
     )
 
 

@@ -163,13 +163,14 @@ CACHE_DATASET = "SceneFlowDataset"
 
 def check_datasets(names: Sequence[str], config: MidasConfig) -> None:
     """Refuse training data sets that cannot get the targets ``config`` asks for: with a
-    cache, only :data:`CACHE_DATASET` reads them; online targets work with any data set.
+    cache, only :data:`CACHE_DATASET` reads them; online targets and targets from the label
+    (``MIDAS.TARGET: adl``) work with any data set.
 
     Raises:
         ValueError: Naming the data sets and the way out.
     """
     other = sorted({n for n in names if n != CACHE_DATASET})
-    if not config.online and other:
+    if config.source == "cache" and other:
         raise ValueError(
             f"MIDAS.CACHE_DIR: expected DATA_CONFIG.DATA_INFOS of {CACHE_DATASET} only (the data set "
             f"whose cached targets the plug-in reads), got {other}; build the targets in the training "

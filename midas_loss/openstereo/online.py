@@ -41,14 +41,15 @@ import torch
 from torch import Tensor, nn
 
 from ..core.slots import pad_slots
+from ..family import target_kind
 from ..io.images import IMAGENET_MEAN, IMAGENET_STD
 from ..offline.ensemble import load_ensemble
 from ..offline.inference import autocast_dtype
 from ..offline.stages import run_members
 from ..online import OnlineTarget, crop_window
-from ..target import MidasTarget
 from .config import MidasConfig
 from .grid import coordinate_grid, grid_window
+from .targets import target_module
 
 __all__ = [
     "CLEAN_LEFT",
@@ -287,10 +288,16 @@ def load_members(
     random pair of size ``probe`` (every rank of a DDP run holds its own copy).
 
     Raises:
-        ValueError: A spec that does not resolve, or members whose D is not ``MODEL.MAX_DISP``.
+        ValueError: A spec that does not resolve, members whose D is not ``MODEL.MAX_DISP``, or
+            a ``MIDAS.DISTILL_MEMBER`` that is not one of them.
     """
     spec = str(config.online_ensemble)
     members = [m.to(device).eval().requires_grad_(False) for m in load_ensemble(spec)]
+    if config.target == "kd" and not config.distill_member < len(members):
+        raise ValueError(
+            f"MIDAS.DISTILL_MEMBER: expected the index of one of the {len(members)} members of {spec} "
+            f"(0 to {len(members) - 1}), got {config.distill_member}"
+        )
     gen = torch.Generator().manual_seed(0)
     left = torch.rand(3, *probe, generator=gen).to(device)
     with torch.inference_mode():
@@ -312,24 +319,30 @@ class OnlineTargets:
 
     Args:
         members: The frozen members, on the training device.
-        config: The ``MIDAS:`` section (preset, precision, normalisation, slots, margin).
+        config: The ``MIDAS:`` section (target, preset, precision, normalisation, slots, margin).
         max_disp: ``MODEL.MAX_DISP``.
         transforms: The config's ``DATA_TRANSFORM.TRAINING`` list (for :func:`input_map`).
+
+    Attributes:
+        target: The construction (``MIDAS.TARGET``: :func:`~midas_loss.openstereo.targets.
+            target_module`), which the loss reads to pick its kind's loss.
 
     Shape:
         - input_data["left"], ["right"] (or the members' copies): (B, 3, h, w); the members'
           copies on windows: (B, 3, h + 2 margin, w + D + 2 margin), with
           input_data[WINDOW_KEY]: (B, 4)
         - input_data["disp"]: (B, h, w)
-        - output: (B, K, 3, h, w), float32, on the images' device
+        - output: (B, K, 3, h, w) mode parameters (``midas``), or (B, D, h, w) dense
+          (distillation), float32, on the images' device
     """
 
     def __init__(
         self, members: Sequence[nn.Module], config: MidasConfig, max_disp: int, transforms: Sequence[Mapping[str, Any]]
     ) -> None:
         self.config = config
+        self.target = target_module(config, max_disp)
         self.online = OnlineTarget(
-            list(members), num_bins=max_disp, target=MidasTarget(preset=config.preset),  # type: ignore[arg-type]
+            list(members), num_bins=max_disp, target=self.target,
             margin=config.online_margin, precision=config.online_precision,  # type: ignore[arg-type]
             target_batch_size=config.online_target_batch,
         )
@@ -353,4 +366,6 @@ class OnlineTargets:
                 [right[i, :, :vh, :vw] for i, (vh, vw, _, _) in enumerate(where)],
                 disp, [(cy, cx, h, w) for _, _, cy, cx in where],
             )
+        if target_kind(self.target) == "dense":
+            return params
         return pad_slots(params, self.config.num_slots or max(1, int(params.shape[1])))

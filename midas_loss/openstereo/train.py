@@ -32,6 +32,7 @@ from typing import Any
 
 from .config import midas_config
 from .online import online_note
+from .targets import target_note
 from .trainers import cpu_process, register
 from .upstream import PINNED_COMMIT, add_to_path, check_checkout, stub_optional_models
 
@@ -103,8 +104,9 @@ def load_entry_point(root: str) -> ModuleType:
 
 def prepare(root: str, cfg_file: str, *, force: bool = False, cpu: bool = False, stubs: bool = True,
             data_paths: dict[str, str] | None = None) -> list[str]:
-    """Everything but running: check, stub, import, read ``MIDAS:``, register; with
-    ``MIDAS.ONLINE_ENSEMBLE``, print (rank 0) what the online targets allow and see.
+    """Everything but running: check, stub, import, read ``MIDAS:``, register; print (rank 0)
+    the baseline ``MIDAS.TARGET`` and how it is trained, and with ``MIDAS.ONLINE_ENSEMBLE``
+    what the online targets allow and see.
 
     Returns:
         What was registered (see :func:`~midas_loss.openstereo.trainers.register`).
@@ -121,6 +123,9 @@ def prepare(root: str, cfg_file: str, *, force: bool = False, cpu: bool = False,
         importlib.import_module("cfgs.data_basic").DATA_PATH_DICT.update(data_paths)
     midas = midas_config(cfgs.get("MIDAS"))
     done = register(cfgs, midas, cpu=cpu)
+    note = None if midas is None else target_note(midas, int(cfgs["MODEL"]["MAX_DISP"]))
+    if note is not None and int(os.environ.get("RANK", "0")) == 0:
+        print("midas_loss.openstereo: " + note, flush=True)
     if midas is not None and midas.online and int(os.environ.get("RANK", "0")) == 0:
         names = [str(t.get("NAME")) for t in cfgs["DATA_CONFIG"]["DATA_TRANSFORM"].get("TRAINING") or []]
         print("midas_loss.openstereo: " + online_note(names, str(midas.online_ensemble), midas.online_margin if midas.online_windows else None), flush=True)

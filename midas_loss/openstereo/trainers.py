@@ -12,6 +12,9 @@ OpenStereo file changes.
   start-up self-test, before upstream's own ``build_model`` (device, SyncBN, DDP, weights).
   With ``MIDAS.ONLINE_ENSEMBLE`` it also loads the members on this rank's device (frozen,
   held by the loss, not by the model: no DDP gradients, checkpoints stay upstream's).
+* The data sets: with a cache, OpenStereo's SceneFlow data set becomes one that reads the
+  targets; with ``MIDAS.ONLINE_ENSEMBLE`` every data set of ``DATA_INFOS`` keeps the members'
+  images; with ``MIDAS.TARGET: adl`` (built from the label in the loss) they stay upstream's.
 * ``cpu=True`` (tests, machines without CUDA) makes every trainer run on the CPU: the device
   is ``cpu`` instead of ``cuda:LOCAL_RANK`` and DDP is built without ``device_ids``.
 """
@@ -156,7 +159,8 @@ def register(cfgs: Mapping[str, Any], midas: MidasConfig | None, *, cpu: bool = 
         ValueError: ``MIDAS:`` with an unsupported model, DME for a model whose final
             disparity has no volume, weights of the wrong length, (online targets) a
             transform the plug-in does not know, or (a cache) a data set other than
-            SceneFlow's.
+            SceneFlow's. (``MIDAS.DISTILL_MEMBER`` beyond the ensemble is refused when the
+            members load, in ``build_model``.)
     """
     modeling = sys.modules["stereo.modeling"]
     datasets = sys.modules["stereo.datasets"]
@@ -193,7 +197,7 @@ def register(cfgs: Mapping[str, Any], midas: MidasConfig | None, *, cpu: bool = 
             sub.midas_base = base  # type: ignore[attr-defined]
             registry[key] = sub
             done.append(f"stereo.modeling:{key}")
-    if midas is not None:
+    if midas is not None and midas.source != "label":  # a target from the label needs upstream's data only
         max_disp = int(cfgs["MODEL"]["MAX_DISP"])
         for key in dataset_names if midas.online else [CACHE_DATASET]:
             if key not in datasets.__all__:
