@@ -134,6 +134,9 @@ def test_start_up_checks_every_cache_file(tree: Path, data: dict[str, Path], tmp
         ({"num_bins": 16}, r"MODEL.MAX_DISP: expected the 16 disparity bins the cache was generated for \(1 file"),
         ({"num_bins": D, "settings": {"preset": "official"}},
          r"MIDAS.PRESET: expected 'official', the preset of the cached targets \(1 file\(s\), .* got MIDAS.PRESET paper"),
+        ({"num_bins": D, "settings": {"target": "adl"}},  # ADL's cache: MIDAS.TARGET adl builds it from the crop
+         r"MIDAS.CACHE_DIR: expected cached 'midas' targets, but 1 file\(s\) hold 'adl' targets \(written by "
+         r"midas-loss generate --root DATA_PATH --target adl"),
     ]
     for i, (meta, message) in enumerate(cases):
         cache = tmp_path / f"cache{i}"

@@ -116,7 +116,9 @@ OPENSTEREO_NAMES = CacheNames(
 def check_cache(cache_dir: str, root: str, disp_paths: Sequence[str], num_bins: int, preset: str) -> CacheReport:
     """Start-up check of the cache files of every training sample, from their metadata (no
     target decoded): each sample has a readable file, generated for ``num_bins`` bins with
-    ``preset`` by this package's target algorithm of that preset; the adapters' check
+    ``preset`` by this package's target algorithm of that preset, holding MIDAS targets (the
+    cache is read with ``MIDAS.TARGET: midas`` only: an ADL cache of ``midas-loss generate
+    --target adl`` is refused, its weights would be rendered normalised); the adapters' check
     (:func:`midas_loss.adapters.cachecheck.check_cache`), with OpenStereo's names. Files without
     metadata (the authors' release) are not judged.
 
@@ -135,7 +137,7 @@ def check_cache(cache_dir: str, root: str, disp_paths: Sequence[str], num_bins: 
         ValueError: The problems, one per line, each naming the setting and the fix.
     """
     report = adapter_check(cache_dir, [os.path.join(root, d) for d in disp_paths], root=root, maxdisp=num_bins,
-                           preset=preset, names=OPENSTEREO_NAMES)
+                           preset=preset, names=OPENSTEREO_NAMES, target="midas")
     problems = report.problems()
     if problems:
         raise ValueError("\n".join(problems))
