@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import runpy
 from pathlib import Path
 from typing import Any
@@ -69,7 +70,7 @@ def test_baseline_arms_and_their_targets() -> None:
 def test_baselines_preset_and_command_line() -> None:
     b = C.PRESETS["baselines"]
     assert b.study and b.methods == C.BASELINE_ARMS and b.compare_to == ("midas", "laplacian_ce")
-    assert len(b.seeds) == 3 and b.steps == 300 and b.member_steps == C.PRESETS["study"].member_steps
+    assert len(b.seeds) == 3 and b.steps == 200 and b.member_steps == C.PRESETS["study"].member_steps
     parser = demo_cli.add_arguments(argparse.ArgumentParser())
     cfg = demo_cli.config_from_args(parser.parse_args(["--study", "baselines", "--workers", "1"]))
     assert cfg.methods == C.BASELINE_ARMS and cfg.compare_to == ("midas", "laplacian_ce")
@@ -148,6 +149,11 @@ def test_estimate_is_printed_before_the_run(baselines_run: tuple) -> None:
     first = next(i for i, m in enumerate(log) if "estimated time" in m)
     assert first < next(i for i, m in enumerate(log) if m.startswith("1/4 data"))
     assert {"adl_target", "dense_target"} <= set(results["calibration"])
+    # every network's scores were appended as it finished
+    lines = [json.loads(x) for x in (Path(_cfg.out) / "finished.jsonl").read_text().splitlines()]
+    assert len(lines) == len(results["members"]) + len(results["students"])
+    got = {(x["method"], x["seed"]): x["scores"] for x in lines[len(results["members"]) :]}
+    assert got == {(s["method"], s["seed"]): s["scores"] for s in results["students"]}
 
 
 def test_cached_targets_are_the_targets_of_the_members_volumes(baselines_run: tuple) -> None:

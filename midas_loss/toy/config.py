@@ -368,7 +368,7 @@ class DemoConfig:
 #: ``study`` (the paired study: the default's data, ensemble and training, every arm of
 #: :data:`STUDY_ARMS` x 5 seeds, sized for <= 90 minutes on an idle 2-core machine) and
 #: ``baselines`` (the paper's Tables 3-5: the same data and ensemble, every arm of
-#: :data:`BASELINE_ARMS` x 3 seeds x 300 steps, compared with MIDAS and with LaplacianCE;
+#: :data:`BASELINE_ARMS` x 3 seeds x 200 steps, compared with MIDAS and with LaplacianCE;
 #: sized for <= 120 minutes on a 2-core machine shared with about two other busy processes).
 #: Running times: docs/mini_pipeline.md.
 PRESETS: dict[str, DemoConfig] = {
@@ -378,7 +378,7 @@ PRESETS: dict[str, DemoConfig] = {
         out="midas_baselines",
         methods=BASELINE_ARMS,
         seeds=(0, 1, 2),
-        steps=300,
+        steps=200,
         study=True,
         compare_to=("midas", "laplacian_ce"),
     ),

@@ -38,7 +38,9 @@ gives more throughput than one process with two threads). Nothing is tuned on th
 all settings are fixed before it is loaded, and every number that comes out is reported.
 
 Outputs under ``out``: ``data/`` (the training set), ``cache_*/`` (targets),
-``checkpoints/``, ``results.json`` (configuration, timings, every number per seed),
+``checkpoints/``, ``finished.jsonl`` (each network's scores as it finishes, one JSON line per
+network: what survives a run that stops), ``results.json`` (configuration, timings, every
+number per seed),
 ``table.md`` (the printed tables) and ``figures/*.png`` (disparity and error maps, needs
 matplotlib). With ``study=True`` (``--study``) also the paired statistics against the
 ``compare_to`` arms (:mod:`~midas_loss.toy.stats`): ``results.json["study"]`` (the first) and
@@ -215,6 +217,20 @@ def run_pipeline(
         (out / sub).mkdir(exist_ok=True)
     timings: dict[str, float] = {}
     t_start = time.perf_counter()
+    finished = out / "finished.jsonl"
+    finished.unlink(missing_ok=True)
+
+    def record(jobs: list[dict[str, Any]]) -> Callable[[int, dict[str, Any]], None]:
+        """Append each finished network's scores to ``finished.jsonl`` (kept if the run stops)."""
+
+        def write(i: int, res: dict[str, Any]) -> None:
+            j = jobs[i]
+            line = {"name": j["name"], "method": j["method"], "seed": j["init_seed"], "scores": res["scores"]}
+            with open(finished, "a") as f:
+                f.write(json.dumps(jsonable({**line, "train_seconds": res["train_seconds"]})) + "\n")
+
+        return write
+
     runner = Runner(cfg.workers, cfg.threads)
     try:
         # 1. data
@@ -274,7 +290,7 @@ def run_pipeline(
             enabled=cfg.progress,
             every=15,
         )
-        member_res = runner.map(run_job, [(j,) for j in member_jobs], bar)
+        member_res = runner.map(run_job, [(j,) for j in member_jobs], bar, done=record(member_jobs))
         bar.close()
         timings["ensemble"] = time.perf_counter() - t0
 
@@ -315,7 +331,7 @@ def run_pipeline(
         bar = Progress(
             n_students * cfg.steps, "4/4 students", unit="step", enabled=cfg.progress, every=15
         )
-        student_res = runner.map(run_job, [(j,) for j in jobs], bar)
+        student_res = runner.map(run_job, [(j,) for j in jobs], bar, done=record(jobs))
         bar.close()
         timings["students"] = time.perf_counter() - t0
     finally:

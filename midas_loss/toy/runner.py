@@ -125,8 +125,10 @@ class Runner:
         args: list[tuple[Any, ...]],
         bar: Progress,
         count: Callable[[Any], int] | None = None,
+        done: Callable[[int, Any], None] | None = None,
     ) -> list[Any]:
-        """``[fn(*a) for a in args]``; messages on the queue and ``count(result)`` feed the bar."""
+        """``[fn(*a) for a in args]``; messages on the queue and ``count(result)`` feed the bar,
+        and ``done(i, result)`` is called as each call finishes (in the order they finish)."""
         results: list[Any] = [None] * len(args)
         if self.pool is None:
             for i, a in enumerate(args):
@@ -134,16 +136,20 @@ class Runner:
                 self._drain(bar)
                 if count is not None:
                     bar.update(count(results[i]))
+                if done is not None:
+                    done(i, results[i])
             return results
         futures = {self.pool.submit(fn, *a): i for i, a in enumerate(args)}
         pending = set(futures)
         while pending:
-            done, pending = cf.wait(pending, timeout=0.5, return_when=cf.FIRST_COMPLETED)
+            finished, pending = cf.wait(pending, timeout=0.5, return_when=cf.FIRST_COMPLETED)
             self._drain(bar)
-            for f in done:
+            for f in finished:
                 results[futures[f]] = f.result()
                 if count is not None:
                     bar.update(count(results[futures[f]]))
+                if done is not None:
+                    done(futures[f], results[futures[f]])
         self._drain(bar)
         return results
 

@@ -1,7 +1,9 @@
 """The study's report: ``study.md`` and the per-seed figures (internal API of the toy pipeline).
 
 The numbers come from :func:`midas_loss.toy.stats.compare_arms` (the ``"study"`` entry of the
-pipeline's result); every difference is written with its confidence interval and sign count.
+pipeline's result, against the first ``compare_to`` arm, and its ``"comparisons"``, against the
+others); every difference is written with its confidence interval and sign count, and the
+paper's orderings follow when their arms were trained (:mod:`midas_loss.toy.paper`).
 """
 
 from __future__ import annotations
