@@ -271,8 +271,9 @@ def find_modes(
         backend: ``"auto"``: the compiled numba kernel for float32/float64 CPU volumes when
             numba is installed (``pip install "midas-loss[fast]"``), else the vectorized torch
             code. ``"torch"`` or ``"numba"`` force one (``"numba"`` raises where it cannot
-            run). Both give the same modes; on CPU the same bits (the kernel adds the same
-            float64 prefix sums in the same order and evaluates the same formulas).
+            run). Both give the same modes; on CPU the same bits (the kernel sums each mode's
+            own interval directly in float64, relative to its peak bin and in bin order, as
+            the torch code's ``_interval_stats`` does, and evaluates the same formulas).
 
     Returns:
         Mode parameters, channels (w, mu, b) in extraction order; unused slots are (0, 0, 1).

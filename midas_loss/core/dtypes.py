@@ -10,8 +10,8 @@ __all__ = ["compute_dtype", "index_dtype"]
 def compute_dtype(*dtypes: torch.dtype) -> torch.dtype:
     """The floating dtype reductions run in: float64 if any input is float64, else float32.
 
-    Half inputs (float16, bfloat16) are computed in float32: their sums and prefix sums over
-    D bins would lose the mass of the small bins.
+    Half inputs (float16, bfloat16) are computed in float32: their sums over D bins would lose
+    the mass of the small bins.
     """
     return torch.float64 if any(dt == torch.float64 for dt in dtypes) else torch.float32
 

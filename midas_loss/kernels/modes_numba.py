@@ -121,7 +121,7 @@ def _modes_scratch(nd, block, like):  # pragma: no cover - compiled
     """One thread's scratch for :func:`_block_modes` at D = ``nd``, ``block`` pixels, the dtype
     of the array ``like``: ``buf`` (D + 2, block), ``maps`` (2, D, block) int32 (where left and
     right walks stop), ``bits`` ((D + 31) // 32, block) uint32, ``start`` (block,) int32,
-    ``pre`` (2, D + 1, block) float64 (prefix sums), ``ints`` (5, D) int32 (a pixel's hills
+    ``ints`` (5, D) int32 (a pixel's hills
     ``lo`` / ``hi``, the extraction ``order``, sort scratch, peak bins), ``key`` (D,) and
     ``low`` (block,) (the value rule's running minimum) and ``acc`` (block,) float64 (its
     sum)."""
