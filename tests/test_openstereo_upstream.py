@@ -277,6 +277,49 @@ def test_one_step_with_online_targets(tree: Path, tmp_path: Path, windows: bool)
     assert all(torch.isfinite(p.grad).all() for p in trainer.model.parameters() if p.grad is not None)
 
 
+@pytest.mark.parametrize("target", ["adl", "kd", "average", "entropy", "confidence"])
+def test_one_step_with_a_baseline(tree: Path, tmp_path: Path, target: str) -> None:
+    """MIDAS.TARGET's baselines on upstream's GwcNet, with upstream's RandomScale before the crop
+    and Y_JITTER in it: ADL built from the crop's label in the loss (no cache, no members,
+    upstream's data set; every parameter upstream's loss reaches gets a gradient), or a dense
+    distillation target from two GwcNet members in the step, trained with DistributionCE."""
+    from midas_loss import ADLTarget, DistillationTarget, DistributionCE, MixtureLaplacianCE
+
+    root, _ = _data(tmp_path, "GwcNet")
+    max_disp = CASES["GwcNet"][3]
+    midas: dict[str, Any] = {"TARGET": target}
+    if target != "adl":
+        midas["ONLINE_ENSEMBLE"] = f"{_online_ensemble(tree, tmp_path)}:members"
+    cfg = _config(tree, tmp_path, "GwcNet", root, midas)
+    data = yaml.safe_load(cfg.read_text())
+    data["DATA_CONFIG"]["DATA_TRANSFORM"]["TRAINING"][:0] = [
+        {"NAME": "RandomScale", "SIZE": list(CASES["GwcNet"][2]), "MIN_SCALE": 0.0, "MAX_SCALE": 0.3,
+         "SCALE_PROB": 1.0, "STRETCH_PROB": 0.0},
+    ]
+    for t in data["DATA_CONFIG"]["DATA_TRANSFORM"]["TRAINING"]:
+        if t["NAME"] == "RandomCrop":
+            t["Y_JITTER"] = True
+    cfg.write_text(yaml.safe_dump(data))
+    trainer = _trainer(tree, cfg, root)
+    get_loss = trainer.model.get_loss
+    state = {k: v.clone() for k, v in trainer.model.state_dict().items()}
+    batch, loss = _step(trainer)
+    assert TARGET_KEY not in batch and torch.isfinite(loss) and float(loss) > 0
+    params = dict(trainer.model.named_parameters())
+    assert all(torch.isfinite(p.grad).all() for p in params.values() if p.grad is not None)
+    if target == "adl":
+        assert isinstance(get_loss.target, ADLTarget) and get_loss.online is None
+        assert isinstance(get_loss.criterion, MixtureLaplacianCE) and get_loss.criterion.normalize is False
+        _, unused = _upstream(trainer, "GwcNet", state, batch)
+        assert {n for n, p in params.items() if p.requires_grad and p.grad is None} == unused
+    else:
+        assert isinstance(get_loss.target, DistillationTarget) and isinstance(get_loss.criterion, DistributionCE)
+        dense = get_loss.online(batch)
+        b, _, h, w = batch["left"].shape
+        assert dense.shape == (b, max_disp, h, w) and torch.isfinite(dense).all()
+        torch.testing.assert_close(dense.sum(1), torch.ones(b, h, w), atol=1e-4, rtol=0)
+
+
 def test_windows_follow_upstreams_crop(tree: Path) -> None:
     """The members' window is located by replaying upstream's own RandomCrop (with Y_JITTER)
     and RightBottomCrop on a coordinate grid: OnlineTarget's rule around the crop, the right
