@@ -27,10 +27,9 @@ The paper's baselines (``TARGET``, default ``midas``)::
 
     MIDAS:
         TARGET: kd                               # kd | average | entropy | confidence: dense
-        ONLINE_ENSEMBLE: ensemble.py:members     # distillation, built in the training step only
+        ONLINE_ENSEMBLE: ensemble.py:members     # required: distillation is built in the training step
         DISTILL_MEMBER: 0                        # kd only: the teacher's index in the ensemble
-        DISTILL_TEMPERATURE: 1.0                 # entropy only: its softmax's temperature
-        DISTILL_LABEL_SCALE: 0.8                 # confidence only: the label distribution's b
+        # DISTILL_TEMPERATURE: 1.0 (entropy only), DISTILL_LABEL_SCALE: 0.8 (confidence only)
 
 Without the section, training is upstream's.
 """
