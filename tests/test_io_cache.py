@@ -190,3 +190,15 @@ def test_save_validation(tmp_path: Path) -> None:
         save_target(tmp_path / "x.npz", params(), None, compresslevel=10)
     save_target(tmp_path / "bf.npz", params().bfloat16(), None)  # any floating tensor dtype
     assert not [x for x in tmp_path.iterdir() if x.name.endswith(".tmp")]
+
+
+def test_cached_target_names_the_files_target(tmp_path: Path) -> None:
+    from midas_loss.io.cache import DEFAULT_TARGET, cached_target
+
+    save_target(tmp_path / "adl.npz", params(), {"settings": {"target": "adl", "dtype": "float16"}})
+    save_target(tmp_path / "old.npz", params(), {"settings": {"preset": "paper"}})  # before the field
+    save_target(tmp_path / "bare.npz", params(), None)  # the authors' files
+    assert cached_target(read_metadata(tmp_path / "adl.npz")) == "adl"
+    assert cached_target(read_metadata(tmp_path / "old.npz")) == DEFAULT_TARGET == "midas"
+    assert cached_target(read_metadata(tmp_path / "bare.npz")) is None
+    assert cached_target({"settings": "not a mapping"}) is None

@@ -37,6 +37,7 @@ SHARED_OPTIONS: dict[str, dict[str, Any]] = {
 def add_shared_options(
     parser: argparse.ArgumentParser | argparse._ArgumentGroup,
     *names: str,
+    action: type[argparse.Action] | None = None,
     **helps: str | None,
 ) -> None:
     """Add the shared options ``names`` (in that order) to ``parser`` or an argument group.
@@ -44,6 +45,8 @@ def add_shared_options(
     Args:
         parser: The subcommand's parser or one of its argument groups.
         names: Keys of :data:`SHARED_OPTIONS`, e.g. ``"pad-to"``.
+        action: The ``argparse.Action`` class of those of them that store a value (``None``:
+            argparse's own), for example one that notes which options were given.
         helps: Help texts by option, dashes as underscores (``no_progress=None``: no help);
             an option not named here keeps the help of :data:`SHARED_OPTIONS`, if any.
 
@@ -61,6 +64,8 @@ def add_shared_options(
         key = name.replace("-", "_")
         if key in helps:
             kw["help"] = helps[key]
+        if action is not None and "action" not in kw:
+            kw["action"] = action
         parser.add_argument(f"--{name}", **kw)
 
 

@@ -9,6 +9,9 @@ Format (chosen by measurement, see ``benchmarks/cache_table.py`` and the docs): 
 * ``meta``: UTF-8 JSON as a 1-D uint8 array: format name and version, package version, preset,
   all target hyper-parameters, number of bins, ensemble description, image size, generation
   settings. Authors' files have no ``meta`` (:func:`read_metadata` returns ``None``).
+  ``meta["settings"]["target"]`` names the target the parameters are (``"midas"``, ``"adl"``;
+  :func:`cached_target`): files of ``midas-loss generate`` before ADL caches existed lack it
+  and are MIDAS's.
 
 DEFLATE level 6 is the default; ``compresslevel=0`` stores uncompressed for users who prefer
 read speed to disk space.
@@ -46,9 +49,12 @@ from .npyheader import read_npy_header
 
 __all__ = [
     "CACHE_SUFFIX",
+    "DEFAULT_TARGET",
     "FORMAT_NAME",
     "FORMAT_VERSION",
+    "TARGET_KEY",
     "CacheFileError",
+    "cached_target",
     "load_target",
     "read_metadata",
     "read_target_shape",
@@ -60,6 +66,10 @@ CACHE_SUFFIX = ".npz"
 FORMAT_NAME = "midas-loss-target"
 FORMAT_VERSION = 1
 CacheDtype = Literal["float16", "float32"]
+#: The key of the target's name in a cache file's ``settings``.
+TARGET_KEY = "target"
+#: The target of files whose settings name none (written before other targets could be cached).
+DEFAULT_TARGET = "midas"
 _ZIP_TIME = (1980, 1, 1, 0, 0, 0)
 _CHUNK = 1 << 20
 
@@ -222,6 +232,20 @@ def read_metadata(path: str | os.PathLike[str]) -> dict[str, Any] | None:
     with _open(p) as zf:
         _members(zf, p)
         return _read_meta(zf, p)
+
+
+def cached_target(meta: Mapping[str, Any] | None) -> str | None:
+    """The target a cache file's parameters are, from its metadata (:func:`read_metadata`).
+
+    Returns:
+        ``meta["settings"]["target"]`` (``"midas"``, ``"adl"``), :data:`DEFAULT_TARGET` for
+        settings without it (files written before other targets could be cached), or ``None``
+        when there are no settings to tell (the authors' files, hand-made ones).
+    """
+    settings = meta.get("settings") if isinstance(meta, Mapping) else None
+    if not isinstance(settings, Mapping):
+        return None
+    return str(settings.get(TARGET_KEY, DEFAULT_TARGET))
 
 
 def read_target_shape(path: str | os.PathLike[str]) -> tuple[int, int, int, int]:

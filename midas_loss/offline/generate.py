@@ -5,6 +5,16 @@ every ensemble member, fuses the members' modes with the label via
 :class:`~midas_loss.target.MidasTarget`, and writes the parameters (K, 3, H, W) with metadata to
 ``out/<disparity path>.npz`` (see :mod:`midas_loss.io.cache`).
 
+* Targets built from the label alone (``uses_members`` False: :class:`~midas_loss.adl.ADLTarget`,
+  given with its ``num_bins``) run no ensemble and read no image: only the disparities (see
+  :mod:`._labels`); the arguments that only concern the members are refused. Dense targets
+  (``output_kind == "dense"``: :class:`~midas_loss.distillation.DistillationTarget`, D values per
+  pixel, 0.4 GB per SceneFlow image in float32) are refused: they are trained online
+  (:class:`~midas_loss.online.OnlineTarget`).
+* Every file's settings name its target (``"target"``: ``"midas"``, ``"adl"``; files written
+  before the field existed are MIDAS's), so that a cache of one target is never resumed, or
+  read, as another's.
+
 * Inputs are padded to a multiple of ``pad_to`` at the top and on the right (zeros in the
   normalised input, as the PSMNet/GwcNet test loaders do) and the members' volumes are cropped
   back to the image before the target is built, so row ``r``, column ``c`` of a cache file is
@@ -44,15 +54,16 @@ from torch import nn
 from ..core.checks import check_choice, check_number, check_optional_int
 from ..core.progress import Progress
 from ..io.algorithm import ALGORITHM_KEY, current_algorithm
-from ..io.cache import CACHE_SUFFIX
+from ..io.cache import CACHE_SUFFIX, DEFAULT_TARGET, TARGET_KEY
 from ..io.filelist import StereoSample, cache_path_for, read_filelist
 from ..io.images import Normalize
+from ._labels import check_label_only, run_label_targets
 from ._loop import TargetLoop, print_failure
 from .dist import Shards
 from .ensemble import EnsembleLike, resolve_ensemble
 from .inference import PRECISIONS, Precision, autocast_dtype
 from .resume import scan_cache
-from .samples import PairReader, image_size
+from .samples import PairReader, disparity_size, image_size
 from .stages import WriteSettings
 from .summary import GenerationSummary, disk_estimate
 
@@ -70,7 +81,7 @@ class _Job:
 
     filelist: str
     out: str
-    ensemble: EnsembleLike
+    ensemble: EnsembleLike | None
     root: str
     target: nn.Module
     pad_to: int
@@ -88,20 +99,33 @@ class _Job:
     target_device: str
     target_workers: int | None
     max_in_flight: int | None
+    num_bins: int | None = None  # the label-only target's D (None: from the members)
 
-    def metadata(self, ensemble: str) -> dict[str, Any]:
+    @property
+    def label_only(self) -> bool:
+        """The target is built from the label alone (no ensemble, no image)."""
+        return self.num_bins is not None
+
+    def metadata(self, ensemble: str | None) -> dict[str, Any]:
         """The settings stored in (and compared with) every cache file, JSON-normalised, with
-        the preset's target-algorithm version (see :mod:`midas_loss.io.algorithm`)."""
+        the preset's target-algorithm version (see :mod:`midas_loss.io.algorithm`). A
+        label-only target records its D instead of the members' settings."""
         hparams = dict(getattr(self.target, "hparams", {}))
-        settings = {
+        settings: dict[str, Any] = {
+            TARGET_KEY: hparams.get(TARGET_KEY, DEFAULT_TARGET),
             "preset": hparams.get("preset"),
             "hparams": hparams,
-            "ensemble": ensemble,
-            "pad_to": self.pad_to,
-            "precision": self.precision,
-            "normalize": self.normalize,
             "dtype": self.dtype,
         }
+        if self.label_only:
+            settings["num_bins"] = self.num_bins
+        else:
+            settings.update(
+                ensemble=ensemble,
+                pad_to=self.pad_to,
+                precision=self.precision,
+                normalize=self.normalize,
+            )
         algorithm = current_algorithm(hparams.get("preset"))
         if algorithm is not None:
             settings[ALGORITHM_KEY] = algorithm
@@ -115,7 +139,7 @@ class _Job:
 def generate_targets(
     filelist: str | os.PathLike[str],
     out: str | os.PathLike[str],
-    ensemble: EnsembleLike,
+    ensemble: EnsembleLike | None,
     *,
     root: str | os.PathLike[str] = "",
     target: nn.Module | Mapping[str, Any] | None = None,
@@ -136,7 +160,7 @@ def generate_targets(
     target_workers: int | None = None,
     max_in_flight: int | None = None,
 ) -> GenerationSummary:
-    """Generate and cache MIDAS targets for every sample of a file list.
+    """Generate and cache MIDAS (or ADL) targets for every sample of a file list.
 
     Args:
         filelist: File list, ``left right disparity`` per line.
@@ -144,8 +168,15 @@ def generate_targets(
         ensemble: Spec string (``file.py:fn`` / ``package.module:fn``), a list of members, or a
             callable returning them. A member maps (left, right) batches (B, 3, H, W) to a
             probability volume (B, D, H, W), or a list/tuple of them (the last is used).
+            ``None`` for a target built from the label alone (and only then).
         root: Folder the list's paths are relative to.
-        target: A ``MidasTarget`` or the keyword arguments to build one (``None``: defaults).
+        target: A ``MidasTarget`` or the keyword arguments to build one (``None``: defaults),
+            or a parameter target built from the label alone, such as
+            ``ADLTarget(num_bins=D)`` (its D is required: there are no members to give it).
+            Its run reads only the disparities; ``pad_to``, ``precision``, ``normalize``,
+            ``target_device``, ``target_workers`` and ``max_in_flight`` must keep their
+            defaults. Dense targets (``DistillationTarget``) are refused: train them online
+            with ``OnlineTarget``.
         pad_to: Pad inputs (top and right) to a multiple of this.
         precision: ``"fp32"``, or autocast to ``"bf16"``/``"fp16"`` for the members.
         dtype: Stored dtype.
@@ -177,9 +208,10 @@ def generate_targets(
         The summary, combined over all ranks (the same on every rank).
 
     Raises:
-        ValueError: Existing files made with other settings or another version of the
-            preset's target algorithm (without ``overwrite``), bad arguments, or a bad
-            ensemble.
+        ValueError: Existing files made with other settings, for another target, or by
+            another version of the preset's target algorithm (without ``overwrite``), bad
+            arguments, a bad ensemble, an ensemble or a member-only argument with a label-only
+            target, or a dense target.
         RuntimeError: The target worker processes could not be started
             (``midas_loss.offline.pipeline.WorkerStartError``; its cause is chained).
     """
@@ -209,6 +241,21 @@ def generate_targets(
         raise TypeError(
             f"target: expected a MidasTarget or a mapping of its arguments, got {type(target).__name__}"
         )
+    num_bins = check_label_only(
+        target,
+        ensemble,
+        pad_to=pad_to,
+        precision=precision,
+        normalize=normalize,
+        target_device=target_device,
+        target_workers=target_workers,
+        max_in_flight=max_in_flight,
+    )
+    if num_bins is None and ensemble is None:
+        raise ValueError(
+            f"ensemble: expected the members (a spec, a list or a callable) for the "
+            f"{type(target).__name__} target, got None"
+        )
     job = _Job(
         filelist=os.fspath(filelist),
         out=os.fspath(out),
@@ -230,6 +277,7 @@ def generate_targets(
         target_device=target_device,
         target_workers=target_workers,
         max_in_flight=max_in_flight,
+        num_bins=num_bins,
     )
 
     shards = Shards()
@@ -253,7 +301,7 @@ def _run(job: _Job, shards: Shards, say: Callable[[str], None]) -> GenerationSum
     mine = shards.mine(total)
     ens_desc = job.ensemble if isinstance(job.ensemble, str) else None
     members: list[nn.Module] | None = None
-    if ens_desc is None:  # modules or callables: describe them by resolving now
+    if ens_desc is None and job.ensemble is not None:  # modules or callables: resolve now
         members, ens_desc = resolve_ensemble(job.ensemble)
     settings = job.metadata(ens_desc)
     todo, skipped, regenerated, n_todo = scan_cache(
@@ -266,8 +314,11 @@ def _run(job: _Job, shards: Shards, say: Callable[[str], None]) -> GenerationSum
 
     # ---- plan and disk estimate
     hp0 = getattr(job.target, "hparams", {})
-    slots = hp0.get("max_clusters") or hp0.get("cluster_rounds") or 5
-    size = image_size(samples[todo[0]].resolve("left")) if todo else None
+    slots = hp0.get("max_clusters") or hp0.get("cluster_rounds") or hp0.get("window") or 5
+    size = None
+    if todo:
+        first = samples[todo[0]]
+        size = disparity_size(first.resolve("disparity")) if job.label_only else image_size(first.resolve("left"))
     sizes = [s for s in shards.gather(size) if s is not None]
     say(
         f"midas-loss generate: {total} samples, {n_todo} to generate, {total - n_todo} already cached, "
@@ -281,11 +332,12 @@ def _run(job: _Job, shards: Shards, say: Callable[[str], None]) -> GenerationSum
         regenerated=regenerated,
         dry_run=job.dry_run,
         world_size=shards.world,
+        target=settings[TARGET_KEY],
     )
     if not job.dry_run and todo:
         _generate(job, shards, [samples[i] for i in todo], members, settings, summary)
     summary.seconds = time.perf_counter() - start
-    combined = GenerationSummary(world_size=shards.world, dry_run=job.dry_run)
+    combined = GenerationSummary(world_size=shards.world, dry_run=job.dry_run, target=settings[TARGET_KEY])
     for part in shards.gather(summary):
         combined = combined.merge(part)
     combined.dry_run = job.dry_run
@@ -312,6 +364,18 @@ def _generate(
     dev = torch.device(device)
     if dev.type == "cuda":
         torch.cuda.set_device(dev)
+    bar = Progress(
+        len(todo), "generate", unit="img", enabled=job.progress and shards.rank == 0, every=10.0
+    )
+    paths = [job.cache_path(s) for s in todo]
+    if job.label_only:
+        with bar:
+            run_label_targets(
+                job.target, dev, settings, todo, paths, bar, dtype=job.dtype,
+                compresslevel=job.compresslevel, workers=job.workers, summary=summary,
+                fail=print_failure(shards.rank),
+            )
+        return
     if members is None:
         members, _ = resolve_ensemble(job.ensemble)
     members = [m.to(dev).eval() for m in members]
@@ -334,9 +398,6 @@ def _generate(
         num_workers=job.workers,
         shuffle=False,
     )
-    bar = Progress(
-        len(todo), "generate", unit="img", enabled=job.progress and shards.rank == 0, every=10.0
-    )
     loop = TargetLoop(
         members,
         target,
@@ -351,4 +412,4 @@ def _generate(
         fail=print_failure(shards.rank),
     )
     with bar:
-        loop.run(loader, todo, [job.cache_path(s) for s in todo], bar)
+        loop.run(loader, todo, paths, bar)

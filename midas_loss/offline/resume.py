@@ -1,9 +1,11 @@
 """Resuming a generation run: which cache files exist, are intact and match the settings.
 
 A file that exists and reads back with the same settings is kept; a truncated or corrupt one is
-reported by name and regenerated; files written with other settings, by another version of
-their preset's target algorithm (:func:`~midas_loss.io.algorithm.algorithm_problem`) or without
-metadata stop the run unless ``overwrite``. Temporaries that a killed run left behind are removed.
+reported by name and regenerated; files written with other settings, for another target (their
+``settings["target"]``; files without it are MIDAS's, written before other targets could be
+cached), by another version of their preset's target algorithm
+(:func:`~midas_loss.io.algorithm.algorithm_problem`) or without metadata stop the run unless
+``overwrite``. Temporaries that a killed run left behind are removed.
 Internal API of :mod:`midas_loss.offline`.
 """
 
@@ -15,7 +17,7 @@ import sys
 from typing import Any, NamedTuple
 
 from ..io.algorithm import ALGORITHM_KEY, algorithm_problem
-from ..io.cache import CacheFileError, verify_target
+from ..io.cache import DEFAULT_TARGET, TARGET_KEY, CacheFileError, verify_target
 from .dist import Shards
 
 __all__ = ["Scan", "scan_cache"]
@@ -104,9 +106,10 @@ def scan_cache(
 def _mismatch(meta: dict[str, Any] | None, settings: dict[str, Any]) -> str | None:
     """Why an existing file cannot be kept for a run with ``settings`` (``None``: it can).
 
-    The settings are compared key by key, except the target-algorithm version, which
-    :func:`~midas_loss.io.algorithm.algorithm_problem` judges (a file without it is version
-    1, which is current for the official preset but not for the paper preset).
+    A file made for another target (``settings["target"]``, ``"midas"`` when absent) is
+    named as such first; the settings are compared key by key, except the target-algorithm
+    version, which :func:`~midas_loss.io.algorithm.algorithm_problem` judges (a file without it
+    is version 1, which is current for the official preset but not for the paper preset).
 
     Args:
         meta: The file's metadata (``None``: none).
@@ -115,9 +118,11 @@ def _mismatch(meta: dict[str, Any] | None, settings: dict[str, Any]) -> str | No
     old = meta.get("settings") if meta is not None else None
     if not isinstance(old, dict):
         return "without midas-loss metadata"
-    keys = sorted(
-        k for k in set(old) | set(settings) if k != ALGORITHM_KEY and old.get(k) != settings.get(k)
-    )
+    old = {TARGET_KEY: DEFAULT_TARGET, **old}
+    new = {TARGET_KEY: DEFAULT_TARGET, **settings}
+    if old[TARGET_KEY] != new[TARGET_KEY]:
+        return f"made for the {old[TARGET_KEY]!r} target, not {new[TARGET_KEY]!r}"
+    keys = sorted(k for k in set(old) | set(new) if k != ALGORITHM_KEY and old.get(k) != new.get(k))
     reasons = [f"differ in {', '.join(keys)}"] if keys else []
     stale = algorithm_problem(meta)
     if stale is not None:

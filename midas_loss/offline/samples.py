@@ -9,7 +9,7 @@ import torch
 from ..io.filelist import StereoSample
 from ..io.images import Normalize, image_to_tensor, read_disparity, read_image
 
-__all__ = ["PairReader", "image_size"]
+__all__ = ["LabelReader", "PairReader", "disparity_size", "image_size"]
 
 
 class PairReader(torch.utils.data.Dataset):
@@ -49,6 +49,30 @@ class PairReader(torch.utils.data.Dataset):
             return i, None, None, None, f"{type(e).__name__}: {e}"
 
 
+class LabelReader(torch.utils.data.Dataset):
+    """The disparities alone of file-list samples, for a ``DataLoader`` (targets built from
+    the label, such as ADL's, read no image).
+
+    Item ``i`` is ``(i, disparity, None)``, or ``(i, None, error)`` when sample ``i``'s
+    disparity cannot be read (reported per sample; the run goes on).
+
+    Shape:
+        - disparity: (H, W)
+    """
+
+    def __init__(self, samples: list[StereoSample]) -> None:
+        self.samples = samples
+
+    def __len__(self) -> int:
+        return len(self.samples)
+
+    def __getitem__(self, i: int) -> tuple[Any, ...]:
+        try:
+            return i, torch.from_numpy(read_disparity(self.samples[i].resolve("disparity"))), None
+        except Exception as e:  # reported per sample, the run goes on
+            return i, None, f"{type(e).__name__}: {e}"
+
+
 def image_size(path: str) -> tuple[int, int] | None:
     """``(H, W)`` of an image from its header (``None`` if it cannot be read)."""
     try:
@@ -58,3 +82,12 @@ def image_size(path: str) -> tuple[int, int] | None:
             return im.size[1], im.size[0]
     except Exception:
         return None
+
+
+def disparity_size(path: str) -> tuple[int, int] | None:
+    """``(H, W)`` of a disparity map, read whole (``None`` if it cannot be read)."""
+    try:
+        h, w = read_disparity(path).shape
+    except Exception:
+        return None
+    return int(h), int(w)

@@ -3,9 +3,11 @@
 One image goes through three stages:
 
 1. *inference* (:func:`run_members`): every member on the padded pair, volumes cropped back to
-   the image, on the chosen device;
-2. *target construction* (:func:`build_target`): :class:`~midas_loss.target.MidasTarget` on
-   the volumes and the label, then the stored form (padded to ``max_clusters`` slots, cast to
+   the image, on the chosen device (none for a target built from the label alone, such as
+   :class:`~midas_loss.adl.ADLTarget`);
+2. *target construction* (:func:`build_target`, :func:`build_label_target`):
+   :class:`~midas_loss.target.MidasTarget` on the volumes and the label (or the label-only
+   target on the label), then the stored form (padded to ``max_clusters`` slots, cast to
    the stored dtype) with its statistics (:func:`finish_target`);
 3. *writing* (:func:`write_target`): the metadata and the atomic cache file.
 
@@ -28,7 +30,14 @@ from ..io.cache import FORMAT_NAME, FORMAT_VERSION, save_target
 from .inference import run_padded
 from .summary import ImageStats, image_stats
 
-__all__ = ["WriteSettings", "build_target", "finish_target", "run_members", "write_target"]
+__all__ = [
+    "WriteSettings",
+    "build_label_target",
+    "build_target",
+    "finish_target",
+    "run_members",
+    "write_target",
+]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -40,8 +49,9 @@ class WriteSettings:
         settings: The run's settings stored in every file (see ``generate_targets``).
         dtype: Stored dtype, ``"float16"`` or ``"float32"``.
         compresslevel: DEFLATE level.
-        pad_to: The padding multiple (for ``padded_size``).
-        members: The members' class names.
+        pad_to: The padding multiple (for ``padded_size``; ``None``: no member ran on a
+            padded input, no ``padded_size`` is written).
+        members: The members' class names (empty for a target built from the label alone).
         slots: ``max_clusters`` of the target (``None``: K as built).
         label_weight: The target's ``label_weight`` (for the statistics).
         label_scale: The target's ``label_scale`` (for the statistics).
@@ -50,7 +60,7 @@ class WriteSettings:
     settings: dict[str, Any]
     dtype: str
     compresslevel: int
-    pad_to: int
+    pad_to: int | None
     members: list[str]
     slots: int | None
     label_weight: float | None
@@ -124,6 +134,19 @@ def build_target(target: nn.Module, vols: list[Tensor], disp: Tensor) -> Tensor:
     return params[0].float().cpu()
 
 
+def build_label_target(target: nn.Module, disp: Tensor, dev: torch.device) -> Tensor:
+    """The target of one image from its label alone (a target whose ``uses_members`` is
+    False, called with no member volumes), float32 on the CPU.
+
+    Shape:
+        - disp: (H, W)
+        - output: (K, 3, H, W)
+    """
+    with torch.inference_mode():
+        params = target(None, disp[None].to(dev, torch.float32))
+    return params[0].float().cpu()
+
+
 def finish_target(params: Tensor, ws: WriteSettings) -> tuple[Tensor, ImageStats]:
     """The stored form of a target (padded to ``ws.slots``, in the stored dtype) and its
     statistics.
@@ -147,7 +170,7 @@ def write_target(
         - stored: (K, 3, H, W)
     """
     h, w = int(stored.shape[-2]), int(stored.shape[-1])
-    meta = {
+    meta: dict[str, Any] = {
         "format": FORMAT_NAME,
         "format_version": FORMAT_VERSION,
         "package_version": __version__,
@@ -155,8 +178,9 @@ def write_target(
         "num_bins": num_bins,
         "num_slots": int(stored.shape[0]),
         "image_size": [h, w],
-        "padded_size": [h + (-h % ws.pad_to), w + (-w % ws.pad_to)],
         "members": ws.members,
         "source": source,
     }
+    if ws.pad_to is not None:
+        meta["padded_size"] = [h + (-h % ws.pad_to), w + (-w % ws.pad_to)]
     return save_target(path, stored.numpy(), meta, dtype=ws.dtype, compresslevel=ws.compresslevel)

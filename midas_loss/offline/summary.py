@@ -7,7 +7,10 @@ Statistics, over the pixels with a valid label (slot 0 has weight):
   uni-modal around the label;
 * *isolated-label* pixels: slot 0 is the bare label point (w0 = label_weight and
   b0 = label_scale within 1e-3): no member mode fell into the label's cluster, so the label
-  stood alone against the ensemble.
+  stood alone against the ensemble (MIDAS only).
+
+For ADL's target slot 0 is the centre label's cluster, so its label-only pixels are those whose
+window holds no other cluster; it has no isolated-label count.
 """
 
 from __future__ import annotations
@@ -69,6 +72,7 @@ class GenerationSummary:
             with ``"/"``.
         target_workers: Target worker processes (per rank; 0 without workers).
         peak_in_flight: Most images handed to the workers and not yet written at one time.
+        target: The target of the run (``"midas"``, ``"adl"``): how the statistics are worded.
     """
 
     total: int = 0
@@ -91,6 +95,7 @@ class GenerationSummary:
     target_device: str = ""
     target_workers: int = 0
     peak_in_flight: int = 0
+    target: str = "midas"
 
     def add_written(self, nbytes: int, stats: ImageStats) -> None:
         """Count one written file of ``nbytes`` bytes with its statistics."""
@@ -128,6 +133,7 @@ class GenerationSummary:
             ),
             target_workers=max(self.target_workers, other.target_workers),
             peak_in_flight=max(self.peak_in_flight, other.peak_in_flight),
+            target=self.target,
         )
 
     def format(self) -> str:
@@ -142,7 +148,12 @@ class GenerationSummary:
                 else ""
             ),
         ]
-        if self.target_device:
+        if self.target_device and self.target != "midas":
+            lines.append(
+                f"stages: target {self.target_seconds:.1f} s, writing {self.write_seconds:.1f} s "
+                "(from the labels alone: no ensemble, no image read)"
+            )
+        elif self.target_device:
             workers = f", {self.target_workers} worker(s)" if self.target_workers else ""
             lines.append(
                 f"stages: inference {self.inference_seconds:.1f} s, target "
@@ -162,11 +173,17 @@ class GenerationSummary:
                 f"{k}: {c / v:.2%}" for k, c in enumerate(self.mode_histogram) if k > 0
             )
             lines.append(f"modes per valid pixel: {hist}")
-            lines.append(
-                f"label-only pixels (only slot 0 weighted): {self.label_only_pixels / v:.2%}; "
-                f"isolated label (no member mode in the label's cluster): "
-                f"{self.isolated_label_pixels / v:.2%}"
-            )
+            if self.target == "midas":
+                lines.append(
+                    f"label-only pixels (only slot 0 weighted): {self.label_only_pixels / v:.2%}; "
+                    f"isolated label (no member mode in the label's cluster): "
+                    f"{self.isolated_label_pixels / v:.2%}"
+                )
+            else:
+                lines.append(
+                    f"label-only pixels (only slot 0, the centre label's cluster, weighted): "
+                    f"{self.label_only_pixels / v:.2%}"
+                )
         for path, err in self.failed[:20]:
             lines.append(f"FAILED {path}: {err}")
         if len(self.failed) > 20:
