@@ -174,8 +174,10 @@ class DistillationTarget(nn.Module):
 
     Args:
         method: ``"kd"``, ``"average"``, ``"entropy"`` or ``"confidence"``.
-        member, temperature, label_scale: See :func:`distillation_target` (each is refused
-            away from its default by a method that does not use it).
+        member: See :func:`distillation_target` (refused away from its default by a method
+            that does not use it, as are the next two).
+        temperature: See :func:`distillation_target`.
+        label_scale: See :func:`distillation_target`.
 
     Shape:
         - member_probs: M x (B, D, H, W) or (M, B, D, H, W)

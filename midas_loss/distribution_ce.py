@@ -46,8 +46,10 @@ def distribution_ce(
         disp: Ground-truth disparity; when given, pixels without a valid label are left out.
         valid_mask: Optional boolean mask of pixels to use.
         num_bins: Expected D; None takes D from ``pred``.
-        weights, from_logits, reduction, chunk_elements: As in
-            :func:`~midas_loss.mixture_laplacian_ce`.
+        weights: As in :func:`~midas_loss.mixture_laplacian_ce`.
+        from_logits: As in :func:`~midas_loss.mixture_laplacian_ce`.
+        reduction: As in :func:`~midas_loss.mixture_laplacian_ce`.
+        chunk_elements: As in :func:`~midas_loss.mixture_laplacian_ce`.
 
     Returns:
         A scalar (``"mean"``, ``"sum"``) or (B, H, W) map (``"none"``) in float32 (float64 for

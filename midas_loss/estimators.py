@@ -98,7 +98,8 @@ def argmax_disparity(
 
     Args:
         prob: Probability volume, non-negative.
-        check_values, dtype: As in :func:`soft_argmin`.
+        check_values: As in :func:`soft_argmin`.
+        dtype: As in :func:`soft_argmin`.
 
     Returns:
         Disparity in bins (integer values).
@@ -145,7 +146,8 @@ def dme(prob: Tensor, *, check_values: bool = True, dtype: torch.dtype | None = 
 
     Args:
         prob: Probability volume, non-negative (need not be normalised: the kept mode is).
-        check_values, dtype: As in :func:`soft_argmin`.
+        check_values: As in :func:`soft_argmin`.
+        dtype: As in :func:`soft_argmin`.
 
     Returns:
         Disparity in bins (the dominant mode's expectation).

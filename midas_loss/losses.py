@@ -260,7 +260,10 @@ def laplacian_ce(
         valid_mask: Optional boolean mask (B, H, W).
         num_bins: Expected D; None takes it from ``pred``.
         scale: Laplace scale of the target (> 0), 0.8 by default.
-        weights, from_logits, reduction, chunk_elements: as in :func:`mixture_laplacian_ce`.
+        weights: As in :func:`mixture_laplacian_ce`.
+        from_logits: As in :func:`mixture_laplacian_ce`.
+        reduction: As in :func:`mixture_laplacian_ce`.
+        chunk_elements: As in :func:`mixture_laplacian_ce`.
 
     Returns:
         Scalar or (B, H, W) map, float32 (float64 for float64 input).

@@ -200,7 +200,11 @@ def bad_pixel_rate(
     """Percentage of valid pixels whose absolute error exceeds ``threshold`` (strictly).
 
     Args:
-        pred, disp, valid_mask, max_disp, reduction: As in :func:`epe`.
+        pred: As in :func:`epe`.
+        disp: As in :func:`epe`.
+        valid_mask: As in :func:`epe`.
+        max_disp: As in :func:`epe`.
+        reduction: As in :func:`epe`.
         threshold: Error threshold in pixels, >= 0 (3 for KITTI, 2 for Middlebury half
             resolution, 1 for ETH3D in the paper).
 
@@ -228,7 +232,10 @@ def d1(
     """KITTI's D1: percentage of valid pixels with error > 3 px *and* > 5 % of ``disp``.
 
     Args:
-        pred, disp, valid_mask, max_disp: As in :func:`epe`.
+        pred: As in :func:`epe`.
+        disp: As in :func:`epe`.
+        valid_mask: As in :func:`epe`.
+        max_disp: As in :func:`epe`.
         reduction: ``"pixels"``, ``"images"`` (the KITTI protocol) or ``"none"``.
 
     Returns:

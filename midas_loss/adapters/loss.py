@@ -109,12 +109,18 @@ def replica_loss(
             :meth:`~midas_loss.adapters.capture.VolumeCapture.replicas` gives them; together
             they cover the batch in order (the rows ``DataParallel`` scattered to each).
         outputs: The gathered returned disparities (residual terms).
-        disp, mask: Ground truth and training mask of the whole batch (any device).
+        disp: Ground truth of the whole batch (any device).
+        mask: Training mask of the whole batch (any device).
         target: The target of the whole batch (mode parameters, or dense for
             ``loss="distill"``), best on the CPU: each replica's rows are copied straight to its
             device. ``loss="adl"`` without it: each replica builds ADL's target from its rows of
             the label, on its device.
-        loss, from_logits, preset, scale, residual, target_module: As in ``adapter_loss``.
+        loss: As in ``adapter_loss``.
+        from_logits: As in ``adapter_loss``.
+        preset: As in ``adapter_loss``.
+        scale: As in ``adapter_loss``.
+        residual: As in ``adapter_loss``.
+        target_module: As in ``adapter_loss``.
 
     Returns:
         The scalar loss on ``disp``'s device: the sum of the replicas' sums over the sum of

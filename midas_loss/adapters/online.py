@@ -53,8 +53,9 @@ def online_sample(left: Any, right: Any, window: tuple[int, int, int, int]) -> d
     """What a patched dataset returns for ``--midas-online``: the uncropped images and the crop.
 
     Args:
-        left, right: The uncropped RGB images as read (PIL images or uint8 arrays), before
-            any photometric augmentation.
+        left: The uncropped left RGB image as read (a PIL image or a uint8 array), before any
+            photometric augmentation.
+        right: The uncropped right RGB image, as ``left``.
         window: ``(top, left, height, width)`` of the training crop in them.
 
     Returns:
