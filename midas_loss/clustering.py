@@ -36,6 +36,7 @@ rounding error of ``radius``.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import torch
@@ -233,11 +234,11 @@ def _cluster_rows(pts: Tensor, label: Tensor, num_bins: int, options: dict) -> T
     if min_pts <= 2:
         # Every point with a neighbour is a core point, so there are no border points and
         # clusters are the runs of sorted points with gaps <= radius: no neighbourhood counts.
-        gap_prev = g - torch.cat([torch.full_like(g[..., :1], -inf64), g[..., :-1]], -1)
+        gap_prev = g - torch.cat([torch.full_like(g[..., :1], -math.inf), g[..., :-1]], -1)
         if min_pts <= 1:
             core = valid
         else:
-            gap_next = torch.cat([g[..., 1:], torch.full_like(g[..., :1], inf64)], -1) - g
+            gap_next = torch.cat([g[..., 1:], torch.full_like(g[..., :1], math.inf)], -1) - g
             core = valid & ((gap_prev <= radius) | (gap_next <= radius))
         start = core & (gap_prev > radius)
         border = torch.zeros_like(core)
@@ -251,7 +252,7 @@ def _cluster_rows(pts: Tensor, label: Tensor, num_bins: int, options: dict) -> T
 
         # Clusters start at a core whose previous core lies more than radius below it.
         prev_core = running_max(torch.where(core, g, -inf64), -1)
-        prev_core = torch.cat([torch.full_like(g[..., :1], -inf64), prev_core[..., :-1]], -1)
+        prev_core = torch.cat([torch.full_like(g[..., :1], -math.inf), prev_core[..., :-1]], -1)
         start = core & (g - prev_core > radius)
 
         next_core = running_min_reversed(torch.where(core, g, inf64), -1)
