@@ -17,10 +17,10 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
-from torch import Tensor, nn
+from torch import Tensor
 
-from .core.checks import check_choice, check_floating, check_number, check_rank
-from .losses import REDUCTIONS, mixture_laplacian_ce
+from .core.checks import check_floating, check_rank
+from .losses import _HeadLoss, mixture_laplacian_ce
 
 __all__ = ["DistributionCE", "distribution_ce"]
 
@@ -72,7 +72,7 @@ def distribution_ce(
     )
 
 
-class DistributionCE(nn.Module):
+class DistributionCE(_HeadLoss):
     """Module form of :func:`distribution_ce`, the loss of the dense targets.
 
     Args:
@@ -96,13 +96,7 @@ class DistributionCE(nn.Module):
         from_logits: bool = False,
         reduction: str = "mean",
     ) -> None:
-        super().__init__()
-        self.num_bins = int(check_number("num_bins", num_bins, minimum=1, integer=True))
-        if weights is not None:
-            weights = tuple(float(check_number(f"weights[{i}]", x)) for i, x in enumerate(weights))
-        self.weights = weights
-        self.from_logits = bool(from_logits)
-        self.reduction = check_choice("reduction", reduction, REDUCTIONS)
+        super().__init__(num_bins, weights, from_logits, reduction)
 
     def forward(
         self,
@@ -111,10 +105,4 @@ class DistributionCE(nn.Module):
         disp: Tensor | None = None,
         valid_mask: Tensor | None = None,
     ) -> Tensor:
-        return distribution_ce(
-            pred, target, disp, valid_mask, num_bins=self.num_bins, weights=self.weights,
-            from_logits=self.from_logits, reduction=self.reduction,
-        )
-
-    def extra_repr(self) -> str:
-        return f"num_bins={self.num_bins}, weights={self.weights}, from_logits={self.from_logits}, reduction={self.reduction!r}"
+        return distribution_ce(pred, target, disp, valid_mask, **self._heads())

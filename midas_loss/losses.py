@@ -46,6 +46,7 @@ gets one).
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import Any
 
 import torch
 from torch import Tensor, nn
@@ -295,7 +296,40 @@ def laplacian_ce(
     )
 
 
-class MixtureLaplacianCE(nn.Module):
+class _HeadLoss(nn.Module):
+    """What every loss module over the heads' distributions shares, validated once: D, the
+    heads' deep-supervision weights, logits or probabilities, the reduction. Internal to
+    :mod:`midas_loss` (the loss modules derive from it)."""
+
+    def __init__(
+        self, num_bins: int, weights: Sequence[float] | None, from_logits: bool, reduction: str
+    ) -> None:
+        super().__init__()
+        self.num_bins = int(check_number("num_bins", num_bins, minimum=1, integer=True))
+        if weights is not None:
+            weights = tuple(float(check_number(f"weights[{i}]", x)) for i, x in enumerate(weights))
+        self.weights = weights
+        self.from_logits = bool(from_logits)
+        self.reduction = check_choice("reduction", reduction, REDUCTIONS)
+
+    def _heads(self) -> dict[str, Any]:
+        """The shared options as the loss functions' keyword arguments."""
+        return {
+            "num_bins": self.num_bins,
+            "weights": self.weights,
+            "from_logits": self.from_logits,
+            "reduction": self.reduction,
+        }
+
+    def _options(self) -> dict[str, Any]:
+        """What ``repr`` shows: the shared options, then the subclass's own."""
+        return self._heads()
+
+    def extra_repr(self) -> str:
+        return ", ".join(f"{k}={v!r}" for k, v in self._options().items())
+
+
+class MixtureLaplacianCE(_HeadLoss):
     """Module form of :func:`mixture_laplacian_ce` (MIDAS's training loss).
 
     Args:
@@ -327,13 +361,7 @@ class MixtureLaplacianCE(nn.Module):
         min_scale: float = MIN_SCALE,
         normalize: bool = True,
     ) -> None:
-        super().__init__()
-        self.num_bins = int(check_number("num_bins", num_bins, minimum=1, integer=True))
-        if weights is not None:
-            weights = tuple(float(check_number(f"weights[{i}]", x)) for i, x in enumerate(weights))
-        self.weights = weights
-        self.from_logits = bool(from_logits)
-        self.reduction = check_choice("reduction", reduction, REDUCTIONS)
+        super().__init__(num_bins, weights, from_logits, reduction)
         self.preset = check_choice("preset", preset, PRESETS)
         self.min_scale = float(check_number("min_scale", min_scale, minimum=0.0, strict_min=True))
         check_bool("normalize", normalize)
@@ -349,27 +377,15 @@ class MixtureLaplacianCE(nn.Module):
         valid_mask: Tensor | None = None,
     ) -> Tensor:
         return mixture_laplacian_ce(
-            pred,
-            target,
-            disp,
-            valid_mask,
-            num_bins=self.num_bins,
-            weights=self.weights,
-            from_logits=self.from_logits,
-            reduction=self.reduction,
-            preset=self.preset,
-            min_scale=self.min_scale,
-            normalize=self.normalize,
+            pred, target, disp, valid_mask, preset=self.preset, min_scale=self.min_scale,
+            normalize=self.normalize, **self._heads(),
         )
 
-    def extra_repr(self) -> str:
-        return (
-            f"num_bins={self.num_bins}, weights={self.weights}, from_logits={self.from_logits}, "
-            f"reduction={self.reduction!r}, preset={self.preset!r}, normalize={self.normalize}"
-        )
+    def _options(self) -> dict[str, Any]:
+        return {**self._heads(), "preset": self.preset, "normalize": self.normalize}
 
 
-class LaplacianCE(nn.Module):
+class LaplacianCE(_HeadLoss):
     """Module form of :func:`laplacian_ce` (uni-modal Laplacian CE, scale 0.8 by default).
 
     Shape:
@@ -387,14 +403,8 @@ class LaplacianCE(nn.Module):
         from_logits: bool = False,
         reduction: str = "mean",
     ) -> None:
-        super().__init__()
-        self.num_bins = int(check_number("num_bins", num_bins, minimum=1, integer=True))
+        super().__init__(num_bins, weights, from_logits, reduction)
         self.scale = float(check_number("scale", scale, minimum=0.0, strict_min=True))
-        if weights is not None:
-            weights = tuple(float(check_number(f"weights[{i}]", x)) for i, x in enumerate(weights))
-        self.weights = weights
-        self.from_logits = bool(from_logits)
-        self.reduction = check_choice("reduction", reduction, REDUCTIONS)
 
     def forward(
         self,
@@ -402,19 +412,7 @@ class LaplacianCE(nn.Module):
         disp: Tensor,
         valid_mask: Tensor | None = None,
     ) -> Tensor:
-        return laplacian_ce(
-            pred,
-            disp,
-            valid_mask,
-            num_bins=self.num_bins,
-            scale=self.scale,
-            weights=self.weights,
-            from_logits=self.from_logits,
-            reduction=self.reduction,
-        )
+        return laplacian_ce(pred, disp, valid_mask, scale=self.scale, **self._heads())
 
-    def extra_repr(self) -> str:
-        return (
-            f"num_bins={self.num_bins}, scale={self.scale}, weights={self.weights}, "
-            f"from_logits={self.from_logits}, reduction={self.reduction!r}"
-        )
+    def _options(self) -> dict[str, Any]:
+        return {"num_bins": self.num_bins, "scale": self.scale, **self._heads()}

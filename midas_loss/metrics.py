@@ -22,7 +22,7 @@ float64 when an input is float64; no host synchronisation.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any, Literal
 
 import torch
@@ -183,9 +183,22 @@ def epe(
         - pred, disp, valid_mask: (B, H, W)
         - output: () or (B,) for ``reduction="none"``
     """
+    return _evaluate(pred, disp, valid_mask, max_disp, reduction, lambda err, _gt: err)
+
+
+def _evaluate(
+    pred: Tensor,
+    disp: Tensor,
+    valid_mask: Tensor | None,
+    max_disp: float | None,
+    reduction: Reduction,
+    per_pixel: Callable[[Tensor, Tensor], Tensor],
+) -> Tensor:
+    """Every metric function's one rule: the reduction checked, the valid pixels chosen, the
+    per-pixel score ``per_pixel(abs error, ground truth)`` reduced over them."""
     check_choice("reduction", reduction, REDUCTIONS)
-    err, _gt, valid = _prepare(pred, disp, valid_mask, max_disp)
-    return _reduce(err, valid, reduction)
+    err, gt, valid = _prepare(pred, disp, valid_mask, max_disp)
+    return _reduce(per_pixel(err, gt), valid, reduction)
 
 
 def bad_pixel_rate(
@@ -200,13 +213,13 @@ def bad_pixel_rate(
     """Percentage of valid pixels whose absolute error exceeds ``threshold`` (strictly).
 
     Args:
-        pred: As in :func:`epe`.
-        disp: As in :func:`epe`.
+        pred: Predicted disparity, as in :func:`epe`.
+        disp: Ground truth, as in :func:`epe`.
+        threshold: Error threshold in pixels, >= 0 (3 for KITTI, 2 for Middlebury half
+            resolution, 1 for ETH3D in the paper).
         valid_mask: As in :func:`epe`.
         max_disp: As in :func:`epe`.
         reduction: As in :func:`epe`.
-        threshold: Error threshold in pixels, >= 0 (3 for KITTI, 2 for Middlebury half
-            resolution, 1 for ETH3D in the paper).
 
     Returns:
         The rate in percent; NaN when there is no valid pixel.
@@ -216,9 +229,7 @@ def bad_pixel_rate(
         - output: () or (B,) for ``reduction="none"``
     """
     threshold = float(check_number("threshold", threshold, minimum=0.0))
-    check_choice("reduction", reduction, REDUCTIONS)
-    err, _gt, valid = _prepare(pred, disp, valid_mask, max_disp)
-    return _reduce(_bad_percent(err, threshold), valid, reduction)
+    return _evaluate(pred, disp, valid_mask, max_disp, reduction, lambda err, _gt: _bad_percent(err, threshold))
 
 
 def d1(
@@ -245,9 +256,7 @@ def d1(
         - pred, disp, valid_mask: (B, H, W)
         - output: () or (B,) for ``reduction="none"``
     """
-    check_choice("reduction", reduction, REDUCTIONS)
-    err, gt, valid = _prepare(pred, disp, valid_mask, max_disp)
-    return _reduce(_d1_percent(err, gt), valid, reduction)
+    return _evaluate(pred, disp, valid_mask, max_disp, reduction, _d1_percent)
 
 
 class _Metric(nn.Module):

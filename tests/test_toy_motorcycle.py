@@ -46,7 +46,7 @@ def test_halve_matches_reference(max_spread: float | None) -> None:
 
 def test_halve_validation() -> None:
     img = torch.rand(3, 4, 4)
-    with pytest.raises(ValueError, match=r"disparity: expected shape \(H, W\) = \(4, 4\)"):
+    with pytest.raises(ValueError, match=r"disparity: expected the images' size \(H, W\) = \(4, 4\)"):
         halve_stereo_pair(img, img, torch.rand(4, 5))
     with pytest.raises(ValueError, match="right: expected the shape of left"):
         halve_stereo_pair(img, torch.rand(3, 4, 6), torch.rand(4, 4))

@@ -299,6 +299,17 @@ def check_image_pair(left: Any, right: Any, *, channels: int = 3) -> tuple[Tenso
     return lt, rt
 
 
+def check_sample_sizes(left: Tensor, right: Tensor, disparity: Tensor) -> None:
+    """One sample's images (C, H, W) and disparity (H, W) agree in size (ValueError naming the
+    one that does not)."""
+    if tuple(right.shape) != tuple(left.shape):
+        raise ValueError(f"right: expected the shape of left, {tuple(left.shape)}, got {tuple(right.shape)}")
+    if tuple(disparity.shape) != tuple(left.shape[1:]):
+        raise ValueError(
+            f"disparity: expected the images' size (H, W) = {tuple(left.shape[1:])}, got {tuple(disparity.shape)}"
+        )
+
+
 # ----------------------------------------------------------------- losses' inputs
 
 

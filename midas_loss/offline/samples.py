@@ -6,6 +6,7 @@ from typing import Any
 
 import torch
 
+from ..core.checks import check_sample_sizes
 from ..io.filelist import StereoSample
 from ..io.images import Normalize, image_to_tensor, read_disparity, read_image
 
@@ -36,14 +37,7 @@ class PairReader(torch.utils.data.Dataset):
             left = image_to_tensor(read_image(s.resolve("left")), self.normalize)
             right = image_to_tensor(read_image(s.resolve("right")), self.normalize)
             disp = torch.from_numpy(read_disparity(s.resolve("disparity")))
-            if left.shape != right.shape:
-                raise ValueError(
-                    f"left {tuple(left.shape[1:])} and right {tuple(right.shape[1:])} images differ in size"
-                )
-            if tuple(disp.shape) != tuple(left.shape[1:]):
-                raise ValueError(
-                    f"disparity {tuple(disp.shape)} and image {tuple(left.shape[1:])} differ in size"
-                )
+            check_sample_sizes(left, right, disp)
             return i, left, right, disp, None
         except Exception as e:  # reported per sample, the run goes on
             return i, None, None, None, f"{type(e).__name__}: {e}"

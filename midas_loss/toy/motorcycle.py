@@ -29,7 +29,13 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from ..core.checks import check_choice, check_floating, check_number, check_rank
+from ..core.checks import (
+    check_choice,
+    check_floating,
+    check_number,
+    check_rank,
+    check_sample_sizes,
+)
 from ..datasets.halving import halve_disparity
 from .textures import _skimage_data
 
@@ -78,14 +84,7 @@ def halve_stereo_pair(
     check_rank("left", check_floating("left", left), 3, "(C, H, W)")
     check_rank("right", check_floating("right", right), 3, "(C, H, W)")
     check_rank("disparity", check_floating("disparity", disparity), 2, "(H, W)")
-    if right.shape != left.shape:
-        raise ValueError(
-            f"right: expected the shape of left, {tuple(left.shape)}, got {tuple(right.shape)}"
-        )
-    if tuple(disparity.shape) != tuple(left.shape[1:]):
-        raise ValueError(
-            f"disparity: expected shape (H, W) = {tuple(left.shape[1:])}, got {tuple(disparity.shape)}"
-        )
+    check_sample_sizes(left, right, disparity)
     if max_spread is not None:
         check_number("max_spread", max_spread, minimum=0.0)
     h2, w2 = left.shape[1] // 2, left.shape[2] // 2
