@@ -29,7 +29,9 @@ from midas_loss.io import (
     write_pfm,
 )
 from midas_loss.io.cache import cached_target
+from midas_loss.kernels.launches import OpCounter
 from midas_loss.offline.generate import generate_targets
+from midas_loss.offline.stages import WriteSettings, build_label_target, finish_target
 
 NUM_BINS = 24  # the tiny ensemble's D (test_generate.NUM_BINS), so that both targets share the list
 N_PAIRS = 5
@@ -299,3 +301,23 @@ def test_a_crop_differs_from_the_cached_full_image_only_at_its_border_columns() 
         assert border[:, 4:-4].sum() == 0
         if left > 0:
             assert border.any()  # the control: edges hold other labels than their reflection
+
+
+@pytest.mark.parametrize("size", [(4, 16), (24, 40)])
+def test_per_image_stage_ops_do_not_grow_with_the_image(size: tuple[int, int], monkeypatch: pytest.MonkeyPatch) -> None:
+    """What docs/generation.md states: under the device schedule one image's label-only stages
+    cost adl_target's 621 ATen operations (tests/test_adl.py) plus 6 around it (the label to the
+    device, the result back to the host) and 16 for the stored form and its statistics (two host syncs)."""
+    label = torch.from_numpy(adl_labels(np.random.default_rng(3), size))
+    ws = WriteSettings({}, "float16", 6, None, [], None, None, None)
+    target = ADLTarget(NUM_BINS)
+    with one_thread():
+        cpu = build_label_target(target, label, torch.device("cpu"))
+        monkeypatch.setenv("MIDAS_SCHEDULE", "device")
+        with OpCounter() as build:
+            params = build_label_target(target, label, torch.device("cpu"))
+        with OpCounter() as finish:
+            finish_target(params, ws)
+    torch.testing.assert_close(params, cpu)  # the CPU may run a compiled kernel (last bits of mu)
+    assert (build.total, build.syncs) == (627, 0), build.by_name
+    assert (finish.total, finish.syncs) == (16, 2), finish.by_name
