@@ -4,7 +4,8 @@
 the label alone: no ``--ensemble``, ``--num-bins D`` required); the options of the other
 target, given, are refused by name (they would be ignored), and so are the dense distillation
 targets, which are trained online. Under ``torchrun --nproc_per_node=N -m midas_loss generate
-...`` the file list is sharded over the ranks.
+...`` the file list is sharded over the ranks. Several runs on one ``--out`` share the work
+(:mod:`midas_loss.offline.claims`); a run that left images to another exits with status 0.
 """
 
 from __future__ import annotations
@@ -303,8 +304,9 @@ GENERATE = Subcommand(
     help="generate and cache MIDAS (or ADL) targets for a file list",
     description="Run every pair of --list through the ensemble, build the MIDAS target "
     "(mode parameters (K, 3, H, W)) and cache it per image under --out; with --target adl, "
-    "build ADL's target from each label alone (no ensemble, no image read). Resumable; shard "
-    "with torchrun --nproc_per_node=N -m midas_loss generate ...",
+    "build ADL's target from each label alone (no ensemble, no image read). Resumable; runs "
+    "on one --out share the work (each image claimed by one process, a dead process's claims "
+    "taken over); shard with torchrun --nproc_per_node=N -m midas_loss generate ...",
     add_arguments=add_arguments,
     run=run_generate,
 )

@@ -19,6 +19,7 @@ import torch
 from torch import nn
 
 from ..io.filelist import StereoSample
+from .claims import ClaimedSamples
 from .samples import LabelReader
 from .stages import WriteSettings, build_label_target, finish_target, write_target
 from .summary import GenerationSummary, ImageStats
@@ -105,6 +106,7 @@ def run_label_targets(
     workers: int,
     summary: GenerationSummary,
     fail: Callable[[str, str], None],
+    claimed: ClaimedSamples,
 ) -> None:
     """Build and write the label-only targets of ``todo`` (this rank's share), in order.
 
@@ -120,6 +122,8 @@ def run_label_targets(
         workers: ``DataLoader`` worker processes reading the disparities.
         summary: Where the outcome and the stage times are counted.
         fail: Called with ``(path, error)`` for each failed sample (after counting it).
+        claimed: The positions in ``todo`` this process claims (read in that order); each
+            claim is released once its sample's outcome is counted.
     """
     num_bins = int(settings["num_bins"])
     ws = WriteSettings(
@@ -133,8 +137,9 @@ def run_label_targets(
         label_scale=None,
     )
     loader = torch.utils.data.DataLoader(
-        LabelReader(todo), batch_size=None, num_workers=workers, shuffle=False
+        LabelReader(todo), batch_size=None, sampler=claimed, num_workers=workers
     )
+    release = claimed.book.release
     target = target.to(dev)
     building: list[Interval] = []
     writing: list[Interval] = []
@@ -142,6 +147,7 @@ def run_label_targets(
 
     def failed(path: str, err: str) -> None:
         summary.failed.append((path, err))
+        release(path)
         fail(path, err)
 
     def write(path: str, stored: torch.Tensor, num_bins: int, source: dict[str, str]) -> tuple[int, Interval]:
@@ -156,6 +162,7 @@ def run_label_targets(
                 nbytes, interval = fut.result()
                 writing.append(interval)
                 summary.add_written(nbytes, stats)
+                release(path)
             except Exception as e:
                 failed(path, f"{type(e).__name__}: {e}")
 

@@ -21,6 +21,7 @@ import torch
 from torch import Tensor, nn
 
 from ..io.filelist import StereoSample
+from .claims import ClaimBook
 from .pipeline import (
     Result,
     TargetPool,
@@ -67,6 +68,7 @@ class TargetLoop:
         cast: Autocast dtype of the members.
         summary: Where the outcome is counted.
         fail: Called with ``(path, error)`` for each failed image (after counting it).
+        claims: The run's claims: each image's is released once its outcome is counted.
     """
 
     def __init__(
@@ -83,8 +85,10 @@ class TargetLoop:
         cast: torch.dtype | None,
         summary: GenerationSummary,
         fail: Callable[[str, str], None],
+        claims: ClaimBook,
     ) -> None:
         self.members, self.target, self.dev, self.ws = members, target, dev, ws
+        self.claims = claims
         self.mode = target_device
         self.on_cpu = dev.type == "cpu"
         self.cores = cores_available()
@@ -215,6 +219,7 @@ class TargetLoop:
 
     def _failed(self, path: str, err: str) -> None:
         self.summary.failed.append((path, err))
+        self.claims.release(path)
         self._fail(path, err)
 
     def drain(self, block: bool) -> None:
@@ -225,6 +230,7 @@ class TargetLoop:
                 nbytes, interval = fut.result()
                 self.writing.append(interval)
                 self.summary.add_written(nbytes, stats)
+                self.claims.release(path)
             except Exception as e:
                 self._failed(path, f"{type(e).__name__}: {e}")
         if self.pool is not None:
@@ -238,6 +244,7 @@ class TargetLoop:
             self._failed(self.paths[r.index], r.error or "no result")
         else:
             self.summary.add_written(r.nbytes, r.stats)
+            self.claims.release(self.paths[r.index])
 
     # ---- the whole share
     def run(self, loader: Any, todo: list[StereoSample], paths: list[str], bar: Any) -> None:

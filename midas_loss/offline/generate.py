@@ -14,7 +14,6 @@ every ensemble member, fuses the members' modes with the label via
 * Every file's settings name its target (``"target"``: ``"midas"``, ``"adl"``; files written
   before the field existed are MIDAS's), so that a cache of one target is never resumed, or
   read, as another's.
-
 * Inputs are padded to a multiple of ``pad_to`` at the top and on the right (zeros in the
   normalised input, as the PSMNet/GwcNet test loaders do) and the members' volumes are cropped
   back to the image before the target is built, so row ``r``, column ``c`` of a cache file is
@@ -27,7 +26,8 @@ every ensemble member, fuses the members' modes with the label via
   ``i % WORLD_SIZE``; each rank uses GPU ``LOCAL_RANK`` when CUDA is available and writes only
   its own files; rank 0 prints the combined summary. Results do not depend on the number of
   processes (one image at a time, batch size 1).
-
+* Runs on one ``out`` share the work: each image is claimed by one process (a claim whose
+  process ended is taken over), the others leave it and say to whom (see :mod:`.claims`).
 * ``target_device`` (``--target-device``): targets are built and written either right after
   the members on their device, or by CPU worker processes while the members run on the next
   image (at most ``max_in_flight`` images handed over; see :mod:`.pipeline`); ``"auto"``
@@ -59,10 +59,11 @@ from ..io.filelist import StereoSample, cache_path_for, read_filelist
 from ..io.images import Normalize
 from ._labels import check_label_only, run_label_targets
 from ._loop import TargetLoop, print_failure
+from .claims import ClaimBook, ClaimedSamples
 from .dist import Shards
 from .ensemble import EnsembleLike, resolve_ensemble
 from .inference import PRECISIONS, Precision, autocast_dtype
-from .resume import scan_cache
+from .resume import scan_cache, written_meanwhile
 from .samples import PairReader, disparity_size, image_size
 from .stages import WriteSettings
 from .summary import GenerationSummary, disk_estimate
@@ -304,13 +305,16 @@ def _run(job: _Job, shards: Shards, say: Callable[[str], None]) -> GenerationSum
     if ens_desc is None and job.ensemble is not None:  # modules or callables: resolve now
         members, ens_desc = resolve_ensemble(job.ensemble)
     settings = job.metadata(ens_desc)
-    todo, skipped, regenerated, n_todo = scan_cache(
+    claims = ClaimBook(settings, say)
+    scan = scan_cache(
         [(i, job.cache_path(samples[i])) for i in mine],
         settings,
         shards,
         overwrite=job.overwrite,
         verify=job.verify,
+        claims=claims,
     )
+    todo, skipped, regenerated, n_todo = scan[:4]
 
     # ---- plan and disk estimate
     hp0 = getattr(job.target, "hparams", {})
@@ -335,7 +339,13 @@ def _run(job: _Job, shards: Shards, say: Callable[[str], None]) -> GenerationSum
         target=settings[TARGET_KEY],
     )
     if not job.dry_run and todo:
-        _generate(job, shards, [samples[i] for i in todo], members, settings, summary)
+        try:
+            recheck = written_meanwhile(settings, job.verify, scan.before)
+            _generate(job, shards, [samples[i] for i in todo], members, settings, summary, claims, recheck)
+        finally:
+            claims.release_all()
+            summary.claimed_elsewhere, summary.left_to = sum(claims.elsewhere.values()), dict(claims.elsewhere)
+            summary.wait_hints = {k: o.wait_hint() for k, o in claims.owners.items()}
     summary.seconds = time.perf_counter() - start
     combined = GenerationSummary(world_size=shards.world, dry_run=job.dry_run, target=settings[TARGET_KEY])
     for part in shards.gather(summary):
@@ -352,28 +362,26 @@ def _generate(
     members: list[nn.Module] | None,
     settings: dict[str, Any],
     summary: GenerationSummary,
+    claims: ClaimBook,
+    recheck: Callable[[str], bool],
 ) -> None:
-    """Generate and write the targets of ``todo`` (this rank's share), counting into ``summary``."""
-    device = job.device
-    if device is None:
-        device = (
-            f"cuda:{shards.local_rank % max(torch.cuda.device_count(), 1)}"
-            if torch.cuda.is_available()
-            else "cpu"
-        )
-    dev = torch.device(device)
+    """Generate and write the targets of ``todo`` (this rank's share) that this process claims
+    (``recheck``: whether a claimed file was written meanwhile), counting into ``summary``."""
+    cuda = f"cuda:{shards.local_rank % max(torch.cuda.device_count(), 1)}"
+    dev = torch.device(job.device or (cuda if torch.cuda.is_available() else "cpu"))
     if dev.type == "cuda":
         torch.cuda.set_device(dev)
     bar = Progress(
         len(todo), "generate", unit="img", enabled=job.progress and shards.rank == 0, every=10.0
     )
     paths = [job.cache_path(s) for s in todo]
+    claimed = ClaimedSamples(claims, paths, recheck, lambda: bar.update(1))
     if job.label_only:
         with bar:
             run_label_targets(
                 job.target, dev, settings, todo, paths, bar, dtype=job.dtype,
                 compresslevel=job.compresslevel, workers=job.workers, summary=summary,
-                fail=print_failure(shards.rank),
+                fail=print_failure(shards.rank), claimed=claimed,
             )
         return
     if members is None:
@@ -381,22 +389,13 @@ def _generate(
     members = [m.to(dev).eval() for m in members]
     target = job.target.to(dev)
     hp = dict(getattr(target, "hparams", {}))
-
     ws = WriteSettings(
-        settings=settings,
-        dtype=job.dtype,
-        compresslevel=job.compresslevel,
-        pad_to=job.pad_to,
-        members=[type(m).__name__ for m in members],
-        slots=hp.get("max_clusters"),
-        label_weight=hp.get("label_weight"),
-        label_scale=hp.get("label_scale"),
+        settings=settings, dtype=job.dtype, compresslevel=job.compresslevel, pad_to=job.pad_to,
+        members=[type(m).__name__ for m in members], slots=hp.get("max_clusters"),
+        label_weight=hp.get("label_weight"), label_scale=hp.get("label_scale"),
     )
     loader = torch.utils.data.DataLoader(
-        PairReader(todo, job.normalize),
-        batch_size=None,
-        num_workers=job.workers,
-        shuffle=False,
+        PairReader(todo, job.normalize), batch_size=None, sampler=claimed, num_workers=job.workers
     )
     loop = TargetLoop(
         members,
@@ -410,6 +409,7 @@ def _generate(
         cast=autocast_dtype(job.precision),
         summary=summary,
         fail=print_failure(shards.rank),
+        claims=claims,
     )
     with bar:
         loop.run(loader, todo, paths, bar)

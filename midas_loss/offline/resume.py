@@ -5,22 +5,24 @@ reported by name and regenerated; files written with other settings, for another
 ``settings["target"]``; files without it are MIDAS's, written before other targets could be
 cached), by another version of their preset's target algorithm
 (:func:`~midas_loss.io.algorithm.algorithm_problem`) or without metadata stop the run unless
-``overwrite``. Temporaries that a killed run left behind are removed.
-Internal API of :mod:`midas_loss.offline`.
+``overwrite``. What ended runs left behind (claim files, temporaries) is removed, never what a
+live run holds (:mod:`.claims`); a live run with other settings on the same folder stops this
+one. Internal API of :mod:`midas_loss.offline`.
 """
 
 from __future__ import annotations
 
-import contextlib
 import os
 import sys
+from collections.abc import Callable
 from typing import Any, NamedTuple
 
 from ..io.algorithm import ALGORITHM_KEY, algorithm_problem
 from ..io.cache import DEFAULT_TARGET, TARGET_KEY, CacheFileError, verify_target
+from .claims import ClaimBook, other_settings_error
 from .dist import Shards
 
-__all__ = ["Scan", "scan_cache"]
+__all__ = ["Scan", "scan_cache", "written_meanwhile"]
 
 _SHOWN = 3
 
@@ -32,6 +34,15 @@ class Scan(NamedTuple):
     skipped: int
     regenerated: list[str]
     todo_all_ranks: int
+    before: dict[str, tuple[int, int, int]]  # todo files that existed: (inode, mtime, size)
+
+
+def _signature(path: str) -> tuple[int, int, int] | None:
+    try:
+        st = os.stat(path)
+    except OSError:
+        return None
+    return st.st_ino, st.st_mtime_ns, st.st_size
 
 
 def scan_cache(
@@ -41,6 +52,7 @@ def scan_cache(
     *,
     overwrite: bool,
     verify: str,
+    claims: ClaimBook | None = None,
 ) -> Scan:
     """Check this rank's cache files and agree over the ranks on what is left to do.
 
@@ -50,23 +62,30 @@ def scan_cache(
         shards: The ranks (every rank calls this).
         overwrite: Regenerate every file.
         verify: ``"full"`` decodes existing files, ``"quick"`` checks their zip directory.
+        claims: This run's claims: what ended runs left next to the files is swept first
+            (``None``: a book of its own).
 
     Returns:
-        The sample indices to generate, files kept, corrupt files found, and the number to
-        generate over all ranks.
+        The sample indices to generate, files kept, corrupt files found, the number to
+        generate over all ranks, and the signatures of the files to regenerate.
 
     Raises:
-        ValueError: Files written with other settings on any rank (without ``overwrite``).
+        ValueError: A live generate process with other settings holds a claim in the folder
+            (on any rank), or files written with other settings (without ``overwrite``).
     """
+    book = claims if claims is not None else ClaimBook(settings)
+    live = book.sweep([p for _, p in files])
     todo: list[int] = []
-    todo_paths: list[str] = []
+    before: dict[str, tuple[int, int, int]] = {}
     skipped = 0
     regenerated: list[str] = []
     mismatched: dict[str, list[Any]] = {}  # reason -> [count, first file]
     for i, path in files:
-        if overwrite or not os.path.exists(path):
+        sig = _signature(path)
+        if sig is not None:
+            before[path] = sig  # kept only for the files to regenerate (below)
+        if overwrite or sig is None:
             todo.append(i)
-            todo_paths.append(path)
             continue
         try:
             meta = verify_target(path, full=verify == "full")
@@ -78,15 +97,17 @@ def scan_cache(
             )
             regenerated.append(path)
             todo.append(i)
-            todo_paths.append(path)
             continue
+        del before[path]
         why = _mismatch(meta, settings)
         if why is None:
             skipped += 1
         else:
             mismatched.setdefault(why, [0, path])[0] += 1
-    _remove_stale_temporaries(todo_paths)
-    scans = shards.gather((len(todo), skipped, mismatched))
+    scans = shards.gather((len(todo), skipped, mismatched, live))
+    others = sorted({o for s in scans for o in s[3]})
+    if others:
+        raise other_settings_error(others)
     reasons: dict[str, list[Any]] = {}
     for s in scans:
         for why, (count, first) in s[2].items():
@@ -100,7 +121,42 @@ def scan_cache(
             f"metadata ({'; '.join(shown[:_SHOWN])}{more}); pass overwrite=True (--overwrite) "
             "to regenerate them, or another out folder"
         )
-    return Scan(todo, skipped, regenerated, sum(s[0] for s in scans))
+    return Scan(todo, skipped, regenerated, sum(s[0] for s in scans), before)
+
+
+def written_meanwhile(
+    settings: dict[str, Any], verify: str, before: dict[str, tuple[int, int, int]]
+) -> Callable[[str], bool]:
+    """The test a claimed image goes through: was its file written by another process since
+    the scan (it exists and is not the file the scan saw), so that it can be kept?
+
+    Args:
+        settings: The run's settings.
+        verify: How the file is checked (as in :func:`scan_cache`).
+        before: The scan's signatures of the files to regenerate (:attr:`Scan.before`).
+
+    Raises:
+        ValueError: (from the test) The new file was written with other settings.
+    """
+
+    def test(path: str) -> bool:
+        sig = _signature(path)
+        if sig is None or sig == before.get(path):
+            return False
+        try:
+            meta = verify_target(path, full=verify == "full")
+        except CacheFileError:
+            return False
+        why = _mismatch(meta, settings)
+        if why is not None:
+            raise ValueError(
+                f"out: {path} was written meanwhile by another generate process with other "
+                f"settings ({why}); wait for the other runs on this folder to end, or use "
+                "another out folder"
+            )
+        return True
+
+    return test
 
 
 def _mismatch(meta: dict[str, Any] | None, settings: dict[str, Any]) -> str | None:
@@ -128,19 +184,3 @@ def _mismatch(meta: dict[str, Any] | None, settings: dict[str, Any]) -> str | No
     if stale is not None:
         reasons.append(stale)
     return " and ".join(reasons) or None
-
-
-def _remove_stale_temporaries(paths: list[str]) -> None:
-    """Delete ``.<name>.<random>.tmp`` files that a killed run left next to ``paths``."""
-    wanted: dict[str, set[str]] = {}
-    for p in paths:
-        wanted.setdefault(os.path.dirname(p), set()).add(os.path.basename(p))
-    for folder, names in wanted.items():
-        try:
-            entries = os.listdir(folder)
-        except OSError:
-            continue
-        for e in entries:
-            if e.startswith(".") and e.endswith(".tmp") and e[1:-4].rsplit(".", 1)[0] in names:
-                with contextlib.suppress(OSError):
-                    os.unlink(os.path.join(folder, e))

@@ -73,6 +73,12 @@ class GenerationSummary:
         target_workers: Target worker processes (per rank; 0 without workers).
         peak_in_flight: Most images handed to the workers and not yet written at one time.
         target: The target of the run (``"midas"``, ``"adl"``): how the statistics are worded.
+        claimed_elsewhere: Images left to other ``generate`` processes on the same folder:
+            claimed by a live one, or written by one since this run's scan (see
+            :mod:`.claims`); ``total = done + skipped + len(failed) + claimed_elsewhere``.
+        left_to: Those images by whom (a process's pid, host and start, or ``"written
+            meanwhile by another process"``).
+        wait_hints: How to wait for each process named in ``left_to``.
     """
 
     total: int = 0
@@ -96,6 +102,9 @@ class GenerationSummary:
     target_workers: int = 0
     peak_in_flight: int = 0
     target: str = "midas"
+    claimed_elsewhere: int = 0
+    left_to: dict[str, int] = dataclasses.field(default_factory=dict)
+    wait_hints: dict[str, str] = dataclasses.field(default_factory=dict)
 
     def add_written(self, nbytes: int, stats: ImageStats) -> None:
         """Count one written file of ``nbytes`` bytes with its statistics."""
@@ -134,13 +143,21 @@ class GenerationSummary:
             target_workers=max(self.target_workers, other.target_workers),
             peak_in_flight=max(self.peak_in_flight, other.peak_in_flight),
             target=self.target,
+            claimed_elsewhere=self.claimed_elsewhere + other.claimed_elsewhere,
+            left_to={
+                k: self.left_to.get(k, 0) + other.left_to.get(k, 0)
+                for k in dict.fromkeys([*self.left_to, *other.left_to])
+            },
+            wait_hints={**self.wait_hints, **other.wait_hints},
         )
 
     def format(self) -> str:
         """A human-readable report."""
         lines = [
             f"images: {self.total} total, {self.done} done, {self.skipped} skipped, "
-            f"{len(self.failed)} failed" + (" (dry run)" if self.dry_run else ""),
+            f"{len(self.failed)} failed"
+            + (f", {self.claimed_elsewhere} claimed elsewhere" if self.claimed_elsewhere else "")
+            + (" (dry run)" if self.dry_run else ""),
             f"time: {self.seconds:.1f} s on {self.world_size} process(es)"
             + (
                 f", {self.done / self.seconds:.2f} images/s"
@@ -188,6 +205,15 @@ class GenerationSummary:
             lines.append(f"FAILED {path}: {err}")
         if len(self.failed) > 20:
             lines.append(f"... and {len(self.failed) - 20} more failures")
+        if self.claimed_elsewhere:
+            who = "; ".join(f"{n} to {k}" if k in self.wait_hints else f"{n} {k}" for k, n in self.left_to.items())
+            hints = "; ".join(self.wait_hints.values())
+            lines.append(
+                f"left to other processes on this out folder: {self.claimed_elsewhere} image(s) ({who}). "
+                + (f"To wait for them: {hints}; then rerun" if hints else "Rerun")
+                + " this command to check: it keeps what they wrote and takes over the images "
+                "of a process that has ended"
+            )
         return "\n".join(lines)
 
 
