@@ -11,7 +11,9 @@
 #    the per-pixel reference on every pixel, computed on the GPU (tests/test_exact_reference.py);
 # 3. benchmarks/device_table.py at 256x512 and 540x960 (times, peak memory, ATen ops, host
 #    syncs, agreement with the CPU), the table docs/performance.md lacks;
-# 4. benchmarks/online_table.py's step table on the GPU (cache against online targets).
+# 4. benchmarks/online_table.py's Table 1 on the GPU: for B = 1, 2, 4, 8, the member calls, ATen
+#    operations and host syncs of one OnlineTarget call (counted on the GPU) and the training step
+#    against a cached target (per-sample members on clipped windows, then batched on shifted ones).
 # Each step has its own time limit, and a failing step does not stop the others; the exit
 # status is the number of failed steps.
 set -uo pipefail
@@ -38,6 +40,6 @@ step gpu 30 bash -c 'nvidia-smi --query-gpu=name,memory.total,driver_version --f
 step cuda_tests 180 python -m pytest -q -p no:cacheprovider -o addopts="" -n 8 \
     tests/ -k "cuda and not no_cuda"
 step device_table 240 python benchmarks/device_table.py --device cuda --sizes 256x512 540x960
-step online_table 120 python benchmarks/online_table.py --only steps --device cuda
+step online_table 150 python benchmarks/online_table.py --only batch --device cuda
 cat "$OUT/summary.txt"
 exit "$failed"

@@ -122,11 +122,12 @@ def test_refusals() -> None:
 
 def test_images_of_different_sizes_as_sequences() -> None:
     """Two sequences of per-sample images (mixed sizes, or windows cut already) give what each
-    image gives on its own, and a batch gives what its samples give as a sequence."""
+    image gives on its own (members run per sample here: a batched forward may round
+    differently), and a batch gives what its samples give as a sequence."""
     left, right, disp = scene(h=28, w=64)
     small = (left[..., 2:22, 5:55], right[..., 2:22, 5:55])
     ens = members(2)
-    online = OnlineTarget(ens, num_bins=D, pad_to=4, margin=3, target=MidasTarget(backend="torch"))
+    online = OnlineTarget(ens, num_bins=D, pad_to=4, margin=3, target=MidasTarget(backend="torch"), batch_members=False)
     crops = [(6, 30, 12, 20), (3, 20, 12, 20)]
     cd = torch.stack([disp[0, 6:18, 30:50], disp[0, 5:17, 25:45]])
     got = online([left[0], small[0][0]], [right[0], small[1][0]], cd, crops)

@@ -130,8 +130,8 @@ def test_online_target_is_the_full_image_rule_on_the_crop(tree: Path, data: dict
     scale, shift = online.scale, online.shift
     members = list(online.online.members)
     if windows:
-        want = OnlineTarget(members, num_bins=D, margin=4, target=online.online.target)(
-            left * scale + shift, right * scale + shift, batch["disp"], crops)
+        want = OnlineTarget(members, num_bins=D, margin=4, target=online.online.target, windows="clipped")(
+            left * scale + shift, right * scale + shift, batch["disp"], crops)  # the plug-in cuts clipped windows
         # the window is the rule's: the crop 4 px inside it where the image allows, D more on the left
         for (vh, _, cy, cx), (y, x, _, _) in zip(batch[WINDOW_KEY].tolist(), crops, strict=True):
             assert (cy, cx) == (min(y, 4), min(x, D + 4)) and vh == min(24, y + 20) - max(0, y - 4)
