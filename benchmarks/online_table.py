@@ -32,7 +32,7 @@ one-by-one member calls on the same (shifted) windows.
 
 Usage::
 
-    python benchmarks/online_table.py           # a few minutes on 2 loaded cores
+    python benchmarks/online_table.py --threads 1   # about a minute on 2 cores (load 11)
     python benchmarks/online_table.py --quick   # seconds (the smoke test's size)
     python benchmarks/online_table.py --only batch --device cuda   # Table 1 on a GPU
 """
@@ -262,9 +262,9 @@ def window_table(n_members: int, d: int, train_steps: int, pairs: int, full: tup
     batched = render_mixture(OnlineTarget(members, num_bins=d, target=target, pad_to=8, margin=m)(left, right, cd, crops), d)
     tv = _tv(batched, dense[m, "shifted"])
     changed = tv > 1e-6
-    print(f"batched against one-by-one member calls (margin {m}, shifted): {100 * float(changed.float().mean()):.1f}% "
-          f"of the pixels change, TV of those {float(tv[changed].mean()) if changed.any() else 0.0:.4f}, "
-          f"max {float(tv.max()):.4f}", flush=True)
+    print(f"batched against one-by-one member calls (margin {m}, shifted): {int(changed.sum())} of {changed.numel()} "
+          f"pixels change ({100 * float(changed.float().mean()):.2f}%), TV of those "
+          f"{float(tv[changed].mean()) if changed.any() else 0.0:.4f}, max {float(tv.max()):.4f}", flush=True)
 
 
 def main() -> None:
@@ -291,7 +291,7 @@ def main() -> None:
         if args.only != "windows":
             batch_table(32, (64, 192), (32, 64), [1, 2, 4, 8], 3, steps=3, margin=8, device=device)
         if args.only != "batch":
-            window_table(2, 32, 40, 8, (48, 160), (32, 64), [0, 4, 8, 16], target=MidasTarget())
+            window_table(2, 32, 40, 16, (48, 160), (32, 64), [0, 4, 8, 16], target=MidasTarget())
     print(f"\ntotal {time.perf_counter() - start:.0f} s, load average {os.getloadavg()[0]:.2f} at the end")
 
 
