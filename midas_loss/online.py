@@ -28,7 +28,13 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from .core.checks import check_choice, check_member_values, check_number
+from .core.checks import (
+    assert_volume_values,
+    check_choice,
+    check_member_values,
+    check_number,
+)
+from .core.schedule import device_schedule
 from .core.slots import pad_slots
 from .distillation import DistillationTarget, distillation_target
 from .family import target_kind, uses_members
@@ -51,8 +57,9 @@ class OnlineTarget(nn.Module):
 
     One step costs one call of each member per window size (one for a batch of one image size:
     M calls, not M x B), one target call (or one per ``target_batch_size`` samples) and no host
-    synchronisation of its own: the windows are planned from the crops' host integers, cut as
-    views and stacked, the volumes cut back the same way, nothing is read back from the device.
+    synchronisation of its own on an accelerator: the windows are planned from the crops' host
+    integers, cut as views and stacked, the volumes cut back the same way and checked on the
+    device (``check_values``), nothing is read back.
     The target may synchronise: :class:`~midas_loss.MidasTarget` does not when its
     ``max_modes`` and ``max_clusters`` are fixed (else it reads the numbers of modes and of
     clusters back, once per row chunk each). Fixing them costs memory, not operations: the
@@ -91,8 +98,12 @@ class OnlineTarget(nn.Module):
             stay those of ``members``; each new window size or group size compiles again).
         compile_options: Keyword arguments of ``torch.compile`` (``mode``, ``backend``,
             ``dynamic``, ...), with ``compile_members``.
-        check_values: Check that the members' volumes are finite and non-negative, with one
-            host synchronisation per target call (False: trusted, no synchronisation).
+        check_values: Check that the members' volumes are finite and non-negative (False:
+            trusted). On an accelerator's schedule (a GPU, or ``MIDAS_SCHEDULE=device``) without
+            a host synchronisation: ``torch._assert_async``, 5 operations per member and target
+            call; on CUDA a failure is a device-side assertion, after which the process must
+            restart (see :func:`~midas_loss.core.checks.assert_volume_values`). On the CPU's
+            schedule, the detailed check (one read-back per target call).
 
     Shape:
         - left, right: (B, 3, H, W), the images before the student-only photometric
@@ -130,7 +141,7 @@ class OnlineTarget(nn.Module):
         batch_members: bool = True,
         compile_members: bool = False,
         compile_options: Mapping[str, Any] | None = None,
-        check_values: bool = False,
+        check_values: bool = True,
     ) -> None:
         super().__init__()
         target = target if target is not None else MidasTarget()
@@ -277,7 +288,10 @@ class OnlineTarget(nn.Module):
         """The target of consecutive samples from their members' volumes, checked first when
         ``check_values`` (the target itself then checks nothing again)."""
         with torch.inference_mode():
-            if self.check_values:
+            if self.check_values and device_schedule(vols[0].device):
+                for k, v in enumerate(vols):
+                    assert_volume_values(f"members[{k}]", v)
+            elif self.check_values:
                 check_member_values("members", vols)
             t = self.target
             if isinstance(t, MidasTarget):

@@ -77,12 +77,15 @@ def test_one_member_call_no_sync_and_flat_ops_in_the_batch(middle: bool) -> None
     assert totals[8] <= 1.25 * totals[1], totals
 
 
-def test_what_synchronises_when_asked() -> None:
-    """A value check costs one sync per target call; a target without fixed caps reads its
-    numbers of modes and clusters back (once per row chunk each)."""
+def test_what_synchronises_and_what_the_value_check_costs() -> None:
+    """The value check (on by default) is a device-side assertion here: 5 operations per
+    member, no sync; a target without fixed caps reads its numbers of modes and clusters
+    back (once per row chunk each)."""
     left, right, disp, crops = _batch(2, False)
-    checked, _ = _online(MidasTarget(backend="torch", max_modes=8, max_clusters=4), check_values=True)
-    assert _count(lambda: checked(left, right, disp, crops))[1] == 1
+    capped = MidasTarget(backend="torch", max_modes=8, max_clusters=4)
+    checked, trusted = _online(capped)[0], _online(capped, check_values=False)[0]
+    ops, syncs = _count(lambda: checked(left, right, disp, crops))
+    assert syncs == 0 and ops.total - _count(lambda: trusted(left, right, disp, crops))[0].total == 5 * M
     uncapped, _ = _online(MidasTarget(backend="torch"))
     assert _count(lambda: uncapped(left, right, disp, crops))[1] == 2
     per_sample, _ = _online(MidasTarget(backend="torch", max_modes=8, max_clusters=4), target_batch_size=1)

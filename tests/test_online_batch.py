@@ -151,7 +151,10 @@ def test_mixed_sizes_run_once_per_window_size() -> None:
         assert torch.allclose(got[i, : alone.shape[1]], alone[0], rtol=0, atol=1e-5), i
 
 
-def test_value_check_on_request() -> None:
+def test_value_check_on_either_schedule(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The members' volumes are checked by default: the detailed check on the CPU's schedule,
+    the device-side assertion on the accelerator's (which raises at once on a CPU tensor; its
+    cost is counted in tests/test_device_ops_online.py)."""
     class Broken(ShiftMember):
         def forward(self, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
             out = super().forward(left, right).clone()
@@ -159,11 +162,16 @@ def test_value_check_on_request() -> None:
             return out
 
     left, right, disp = scene()
-    checked = OnlineTarget([ShiftMember(), Broken()], num_bins=D, pad_to=1, check_values=True)
-    with pytest.raises(ValueError, match=r"members\[1\]"):
+    checked = OnlineTarget([ShiftMember(), Broken()], num_bins=D, pad_to=1, target=MidasTarget(backend="torch"))
+    with pytest.raises(ValueError, match=r"members\[1\]: expected finite values, got"):
         checked(left, right, disp)
-    assert OnlineTarget([ShiftMember()], num_bins=D, pad_to=1, check_values=True)(left, right, disp).shape[0] == 1
-    OnlineTarget([ShiftMember(), Broken()], num_bins=D, pad_to=1)(left, right, disp)  # trusted: no check, no sync
+    monkeypatch.setenv("MIDAS_SCHEDULE", "device")
+    with pytest.raises(ValueError, match=r"members\[1\]: expected finite values, got"):
+        checked(left, right, disp)  # torch._assert_async fails at once on a CPU tensor, then the detail
+    assert checked.check_values and OnlineTarget([ShiftMember()], num_bins=D, pad_to=1)(left, right, disp).shape[0] == 1
+    trusted = OnlineTarget([ShiftMember(), Broken()], num_bins=D, pad_to=1, target=MidasTarget(backend="torch"),
+                           check_values=False)
+    assert trusted(left, right, disp).shape[0] == 1  # not checked
 
 
 @pytest.mark.parametrize(("precision", "atol"), [("bf16", 1e-2), ("fp16", 2e-3)])
