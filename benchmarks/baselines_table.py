@@ -5,14 +5,15 @@ For each image size h x w (B = 1, D bins, M synthetic members from ``_volumes.en
 
 * ``target ms``: median time of building the target (``MidasTarget()`` on the default back-end,
   compiled numba on the CPU; ``MidasTarget(backend="torch")``, the device's code on the CPU;
-  ``adl_target``; ``distillation_target`` per method);
+  ``adl_target`` likewise, ``adl (numba)`` the default back-end and ``adl`` the torch code
+  (``backend="torch"``); ``distillation_target`` per method);
 * ``+RSS MiB``: how far the resident size rose above its level before that call;
 * ``target MiB``: the size of what is built (mode parameters (K, 3, h, w) or dense (D, h, w), float32),
   i.e. what a cache file (uncompressed) or the online step holds;
 * ``loss ms``: forward and backward of the loss the family picks (``loss_for_target``) on one
   (1, D, h, w) prediction;
 * ``ops``: ATen operations (GPU kernel launches) of building the target under
-  ``MIDAS_SCHEDULE=device`` (the device's code, so both MIDAS rows count the torch path; counted
+  ``MIDAS_SCHEDULE=device`` (the device's code, so both rows of MIDAS and of ADL count the torch path; counted
   on a 4 x 16 image with the value checks: they do not grow with the image).
 
 Usage::
@@ -59,7 +60,8 @@ def _builders() -> dict[str, tuple[str, Builder]]:
     rows: dict[str, tuple[str, Builder]] = {
         "midas (numba)": ("midas", lambda v, y, d: MidasTarget()(v, y)),
         "midas (torch)": ("midas", lambda v, y, d: MidasTarget(backend="torch")(v, y)),
-        "adl": ("adl", lambda v, y, d: adl_target(y, d)),
+        "adl (numba)": ("adl", lambda v, y, d: adl_target(y, d)),
+        "adl": ("adl", lambda v, y, d: adl_target(y, d, backend="torch")),
     }
     for m in DISTILLATION_METHODS:
         rows[m] = (m, lambda v, y, d, m=m: distillation_target(v, y, method=m))

@@ -39,10 +39,21 @@ D = 192 is the release itself. Invalid labels (non-finite, ``<= 0``, ``>= D``) a
 (the release's training script does it before the call) and the input is never modified (the
 release writes into it). Pixels whose own label is invalid get empty slots ``(0, 0, 1)``.
 
-Cost: vectorised over pixels; the only loops are over the window (clusters x growth steps, at
-most ``window x (window - 1)``), none over pixels and no host synchronisation. Under the device
-schedule the default 1 x 9 window costs 621 ATen operations whatever the image size
-(``tests/test_adl.py``). Memory: a few (B, window, H, W) tensors.
+Back-ends (``backend=``, as for :func:`~midas_loss.midas_target`): the vectorised torch code runs
+everywhere and is the reference; on a CPU with numba installed, ``backend="auto"`` runs a
+compiled per-pixel kernel instead (:mod:`midas_loss.kernels.adl_numba`; float16/bfloat16
+labels are converted to float32 first, as the torch code does). Both give the same cluster
+sizes, weights and scales bit for bit; a cluster's mean may differ in its last bit or two
+(the torch code's sum over the window adds in another order), which moves the rendered target
+by less than 1e-6. The accelerator's schedule (any non-CPU tensor, or ``MIDAS_SCHEDULE=device``)
+always takes the torch code, and ``backend="numba"`` is refused there.
+
+Cost of the torch code: vectorised over pixels; the only loops are over the window (clusters x
+growth steps, at most ``window x (window - 1)``), none over pixels and no host
+synchronisation. Under the device schedule the default 1 x 9 window costs 621 ATen operations
+whatever the image size (``tests/test_adl.py``). Memory: a few (B, window, H, W) tensors. The
+compiled kernel costs a few hundred comparisons per pixel and no memory beyond the output
+(timings of both: ``docs/baselines.md``).
 """
 
 from __future__ import annotations
@@ -55,6 +66,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from .core.checks import (
+    check_choice,
     check_disparity,
     check_floating,
     check_members,
@@ -65,6 +77,7 @@ from .core.checks import (
 from .core.dtypes import compute_dtype
 from .core.masks import valid_disparity
 from .core.slots import EMPTY_SLOT
+from .kernels.runtime import BACKENDS, Backend, use_numba
 
 __all__ = ["ADLTarget", "adl_target"]
 
@@ -92,6 +105,7 @@ def adl_target(
     center_weight: float = 0.8,
     scale: float = 0.8,
     top_k: int | None = None,
+    backend: Backend = "auto",
 ) -> Tensor:
     """ADL's adaptive multi-modal target as mixture parameters (see the module docstring).
 
@@ -106,11 +120,21 @@ def adl_target(
         center_weight: Weight of the centre's cluster (0.8); the others share the rest.
         scale: Laplace scale of every mode (0.8).
         top_k: Clusters kept by weight (None: all ``window``, the release's default).
+        backend: ``"auto"``: the compiled numba kernel for CPU labels when numba is installed
+            (``pip install "midas-loss[fast]"``) and the labels need no gradient, else the
+            vectorised torch code; ``"torch"`` or ``"numba"`` force one (``"numba"`` raises
+            where it cannot run: numba missing, labels not on the CPU, or the device schedule).
+            The same target either way (see the module docstring).
 
     Returns:
         Mode parameters (w, mu, b), the centre label's mode in slot 0, in float32 (float64 for
         float64 labels). Weights sum to at most 1: render with ``normalize=False`` for the
         release's target.
+
+    Raises:
+        ValueError: An option out of range, a width ``<= window // 2``, an unknown ``backend``
+            or ``backend="numba"`` where it cannot run.
+        TypeError: ``disp`` is not a floating tensor.
 
     Shape:
         - disp: (B, H, W)
@@ -122,6 +146,7 @@ def adl_target(
         >>> params.shape, round(float(params[0, 0, 0, 0, 4]), 4)  # pixel 4: {30, 30.5} and 7 others
         (torch.Size([1, 9, 3, 1, 10]), 0.825)
     """
+    check_choice("backend", backend, BACKENDS)
     d = int(check_number("num_bins", num_bins, minimum=1, integer=True))
     _check_options(window, radius, center_weight, scale, top_k)
     disp = check_rank("disp", check_floating("disp", disp), 3, "(B, H, W)")
@@ -134,6 +159,13 @@ def adl_target(
         )
     dtype = compute_dtype(disp.dtype)
     x = disp.to(dtype)
+    if use_numba(backend, x):
+        from .kernels.adl_numba import adl_target_numba
+
+        return adl_target_numba(
+            x, d, window=int(window), radius=float(radius), center_weight=float(center_weight),
+            scale=float(scale), top_k=None if top_k is None else int(top_k),
+        )
     valid = valid_disparity(x, d)
     x = torch.where(valid, x, torch.zeros((), dtype=dtype, device=x.device))
     # (B, N, H, W): entry k is the label at column offset k - pad, reflected at the edges.
@@ -195,7 +227,13 @@ class ADLTarget(nn.Module):
 
     Args:
         num_bins: D (None: from the volumes, or ``forward``'s ``num_bins``).
-        window, radius, center_weight, scale, top_k: See :func:`adl_target`.
+        window: See :func:`adl_target`.
+        radius: See :func:`adl_target`.
+        center_weight: See :func:`adl_target`.
+        scale: See :func:`adl_target`.
+        top_k: See :func:`adl_target`.
+        backend: ``"auto"``, ``"torch"`` or ``"numba"`` (see :func:`adl_target`); not part of
+            :attr:`hparams`, since it does not change the target.
 
     Shape:
         - member_probs: None, or M x (B, D, H, W) (only D is used)
@@ -216,8 +254,10 @@ class ADLTarget(nn.Module):
         center_weight: float = 0.8,
         scale: float = 0.8,
         top_k: int | None = None,
+        backend: Backend = "auto",
     ) -> None:
         super().__init__()
+        check_choice("backend", backend, BACKENDS)
         if num_bins is not None:
             num_bins = int(check_number("num_bins", num_bins, minimum=1, integer=True))
         _check_options(window, radius, center_weight, scale, top_k)
@@ -227,6 +267,7 @@ class ADLTarget(nn.Module):
         self.center_weight = float(center_weight)
         self.scale = float(scale)
         self.top_k = None if top_k is None else int(top_k)
+        self.backend: Backend = backend
 
     @property
     def hparams(self) -> dict[str, Any]:
@@ -259,5 +300,5 @@ class ADLTarget(nn.Module):
             raise ValueError(f"num_bins: expected one D, got {bins} (arguments, module, volumes)")
         return adl_target(
             disp, bins[0], window=self.window, radius=self.radius, center_weight=self.center_weight,
-            scale=self.scale, top_k=self.top_k,
+            scale=self.scale, top_k=self.top_k, backend=self.backend,
         )

@@ -161,7 +161,7 @@ def test_refusals() -> None:
 def test_device_schedule_ops_do_not_grow_with_the_image(size: tuple[int, int], monkeypatch: pytest.MonkeyPatch) -> None:
     h, w = size
     disp = labels(2, h, w, 48, seed=h)
-    cpu = adl_target(disp, 48)
+    cpu = adl_target(disp, 48, backend="torch")  # the CPU schedule of the same code
     monkeypatch.setenv("MIDAS_SCHEDULE", "device")
     with OpCounter() as ops:
         dev = adl_target(disp, 48)

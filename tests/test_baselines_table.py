@@ -25,5 +25,5 @@ def test_baselines_table_quick(monkeypatch: pytest.MonkeyPatch, capsys: pytest.C
     assert out[0].startswith("machine: ")
     rows = [line.split() for line in out if line.strip().startswith("8x32")]
     names = [" ".join(r[1:-5]) for r in rows]
-    assert names == ["midas (numba)", "midas (torch)", "adl", "kd", "average", "entropy", "confidence"]
+    assert names == ["midas (numba)", "midas (torch)", "adl (numba)", "adl", "kd", "average", "entropy", "confidence"]
     assert all(float(r[-4]) >= 0 and int(r[-1]) > 0 for r in rows)
