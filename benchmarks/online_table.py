@@ -151,7 +151,7 @@ def _launches(online: OnlineTarget, args: tuple, calls: list[int]) -> tuple[int,
                 os.environ.pop(SCHEDULE_ENV, None)
             else:
                 os.environ[SCHEDULE_ENV] = env
-    return sum(calls) - before, ops.total, ops.syncs + ops.by_name.get("item.default", 0)
+    return sum(calls) - before, ops.total, ops.syncs
 
 
 def batch_table(d: int, size: tuple[int, int], crop: tuple[int, int], batches: list[int], n_members: int,

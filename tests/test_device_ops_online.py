@@ -35,11 +35,11 @@ class Member(nn.Module):
 
 
 def _count(fn: Callable[[], object]) -> tuple[OpCounter, int]:
-    """The operations of ``fn`` and its host syncs, ``.item()`` included (under inference
-    mode it reaches the dispatcher as ``item``, not as ``_local_scalar_dense``)."""
+    """The operations of ``fn`` and its host syncs (``.item()`` under inference mode, which
+    reaches the dispatcher as ``item``, included: :data:`~midas_loss.kernels.launches.SYNC_OPS`)."""
     with OpCounter() as ops:
         fn()
-    return ops, ops.syncs + ops.by_name.get("item.default", 0)
+    return ops, ops.syncs
 
 
 def _online(target: MidasTarget, **kw) -> tuple[OnlineTarget, list[int]]:
@@ -68,7 +68,7 @@ def test_one_member_call_no_sync_and_flat_ops_in_the_batch(middle: bool) -> None
         before = list(calls)
         ops, syncs = _count(lambda left=left, right=right, disp=disp, crops=crops: online(left, right, disp, crops))
         assert [c - p for c, p in zip(calls, before, strict=True)] == [1] * M, b  # one group
-        assert syncs == 0, (b, ops.sync_ops, ops.by_name.get("item.default"))
+        assert syncs == 0, (b, ops.sync_ops)
         totals[b] = ops.total
         kernels[b] = ops.total - ops.by_name["as_strided.default"]
         # the views: each sample's two windows, and (crops at several places) its M volume cuts

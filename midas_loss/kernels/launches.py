@@ -30,6 +30,7 @@ __all__ = ["SYNC_OPS", "OpCounter"]
 SYNC_OPS: frozenset[str] = frozenset(
     {
         "_local_scalar_dense",
+        "item",  # dispatched as itself (not as _local_scalar_dense) under torch.inference_mode()
         "nonzero",
         "masked_select",
         "unique",
