@@ -18,10 +18,10 @@ from .runtime import KERNEL_DTYPES, use_numba
 
 __all__ = ["KERNELS", "Kernel", "compile_kernels"]
 
-Kernel = Literal["target", "clusters", "modes", "official"]
+Kernel = Literal["target", "clusters", "modes", "official", "adl"]
 #: The compiled kernels, most expensive to compile first: the fused paper target, the clustering,
-#: Algorithm 1 (with the mode count it runs first) and the fused official target.
-KERNELS: tuple[str, ...] = ("target", "clusters", "modes", "official")
+#: Algorithm 1 (with the mode count it runs first), the fused official target and ADL's target.
+KERNELS: tuple[str, ...] = ("target", "clusters", "modes", "official", "adl")
 
 
 #: The clustering options of the calls (as :func:`midas_loss.clustering.cluster_options` gives them).
@@ -48,6 +48,11 @@ def _call(kernel: str, dtype: torch.dtype) -> None:
         from .modes_numba import find_modes_numba
 
         find_modes_numba(probs, 1e-3, 1e-3, None)
+    elif kernel == "adl":
+        from .adl_numba import adl_target_numba
+
+        adl_target_numba(disp, 4, window=9, radius=3.0, center_weight=0.8, scale=0.8, top_k=None)
+        adl_target_numba(disp, 4, window=9, radius=3.0, center_weight=0.8, scale=0.8, top_k=2)
     else:
         from .official_numba import official_target_numba
 
