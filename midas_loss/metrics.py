@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
-from typing import Any, Literal
+from typing import Any, Literal, get_args
 
 import torch
 from torch import Tensor, nn
@@ -54,7 +54,7 @@ __all__ = [
 ]
 
 Reduction = Literal["pixels", "images", "none"]
-REDUCTIONS: tuple[str, ...] = ("pixels", "images", "none")
+REDUCTIONS: tuple[str, ...] = get_args(Reduction)
 
 # KITTI 2015 outlier rule: error > 3 px and > 5 % of the true disparity.
 _D1_PIXELS = 3.0

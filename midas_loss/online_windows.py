@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Sequence
-from typing import Literal
+from typing import Literal, get_args
 
 import torch
 from torch import Tensor
@@ -29,7 +29,7 @@ __all__ = [
 
 WindowRule = Literal["shifted", "clipped"]
 #: The ``windows`` choices of :class:`~midas_loss.OnlineTarget`.
-WINDOWS: tuple[str, ...] = ("shifted", "clipped")
+WINDOWS: tuple[str, ...] = get_args(WindowRule)
 
 Crop = tuple[int, int, int, int]
 

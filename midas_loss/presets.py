@@ -12,11 +12,11 @@ Two presets exist:
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Literal, get_args
 
 from .official.correction import official_label_correction
 
 __all__ = ["PRESETS", "Preset", "official_label_correction"]
 
 Preset = Literal["paper", "official"]
-PRESETS: tuple[str, ...] = ("paper", "official")
+PRESETS: tuple[str, ...] = get_args(Preset)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Sequence
-from typing import ClassVar, Literal, NamedTuple
+from typing import ClassVar, Literal, NamedTuple, get_args
 
 import numpy as np
 import torch
@@ -15,7 +15,7 @@ from ..io.images import read_image
 __all__: list[str] = []  # private module
 
 Region = Literal["occ", "noc"]
-REGIONS: tuple[str, ...] = ("occ", "noc")
+REGIONS: tuple[str, ...] = get_args(Region)
 
 
 class EvalSample(NamedTuple):

@@ -51,7 +51,6 @@ class ETH3D(StereoBenchmark):
     env_var = "MIDAS_ETH3D"
     threshold = 1.0
     default_region: ClassVar[Region] = "noc"
-    reports_d1 = False
 
     def __init__(
         self,

@@ -101,7 +101,6 @@ class Middlebury(StereoBenchmark):
     env_var = "MIDAS_MIDDLEBURY"
     threshold = 2.0
     default_region: ClassVar[Region] = "noc"
-    reports_d1 = False
 
     def __init__(
         self,

@@ -26,7 +26,7 @@ import importlib.util
 import os
 import threading
 from collections.abc import Callable
-from typing import Any, Literal
+from typing import Any, Literal, get_args
 
 import numpy as np
 import torch
@@ -50,7 +50,7 @@ __all__ = [
 ]
 
 Backend = Literal["auto", "torch", "numba"]
-BACKENDS: tuple[str, ...] = ("auto", "torch", "numba")
+BACKENDS: tuple[str, ...] = get_args(Backend)
 
 #: Whether numba is installed (found without importing it: ``import midas_loss`` stays light).
 HAVE_NUMBA = importlib.util.find_spec("numba") is not None
