@@ -1,6 +1,7 @@
 """The MIDAS mini-reproduction on a CPU: ensemble -> `midas-loss generate` -> students -> Motorcycle.
 
-    python examples/mini_pipeline.py            # default configuration
+    python examples/mini_pipeline.py            # every stage; 3 methods x 4 paired seeds, minutes
+    python examples/mini_pipeline.py --full     # the larger run: 4 methods, 600 pairs, 400 steps
     python examples/mini_pipeline.py --quick    # a short run (running times: docs/mini_pipeline.md)
     python examples/mini_pipeline.py --study    # the paired study: 6 arms x 5 seeds, study.md
     python examples/mini_pipeline.py --help     # seeds, steps, workers, ...

@@ -377,6 +377,7 @@ def test_schedule_and_estimate() -> None:
     assert R.schedule([3.0, 2.0, 2.0, 1.0], 2) == 4.0
     assert R.schedule([5.0], 2) == 5.0
     calib = {"step_gwc": 0.5, "step_concat": 0.5, "forward_gwc": 0.05, "forward_concat": 0.05}
+    calib.update(eval=1.0, pair=0.05, target=0.3, write=0.01, read=0.002, step_mixture=0.6)
     one = R.estimate_seconds(C.PRESETS["default"], calib)
     more = R.estimate_seconds(dataclasses.replace(C.PRESETS["default"], steps=1000), calib)
     assert one["total"] == pytest.approx(sum(v for k, v in one.items() if k != "total"))

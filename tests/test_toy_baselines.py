@@ -40,6 +40,13 @@ CALIB = {
     "forward_concat": 0.06,
     "adl_target": 0.8,
     "dense_target": 0.02,
+    "eval": 1.0,
+    "pair": 0.05,
+    "target": 0.3,
+    "write": 0.01,
+    "read": 0.002,
+    "step_mixture": 0.45,
+    "workers": 2.0,
 }
 
 
@@ -98,15 +105,15 @@ def test_baselines_estimate() -> None:
     # target's time, not the members' forward passes
     few = dataclasses.replace(b, methods=("laplacian_ce", "midas", "kd"))
     two = dataclasses.replace(b, methods=("laplacian_ce", "midas", "kd", "average"))
-    per_image = (CALIB["dense_target"] + 0.005) / b.workers / 0.9
+    per_image = (CALIB["dense_target"] + CALIB["write"]) / b.workers
     added = E.estimate_seconds(two, CALIB)["targets"] - E.estimate_seconds(few, CALIB)["targets"]
     assert added == pytest.approx(b.train_pairs * per_image)
     # ADL's .npy pass counts its per-batch time once per image
     adl = dataclasses.replace(b, methods=("laplacian_ce", "midas", "adl"))
     alone = dataclasses.replace(b, methods=("laplacian_ce", "midas"))
     added = E.estimate_seconds(adl, CALIB)["targets"] - E.estimate_seconds(alone, CALIB)["targets"]
-    per_image = (CALIB["adl_target"] / b.batch_size + 0.005) / b.workers / 0.9
-    assert added == pytest.approx(b.train_pairs * per_image + 3.0)
+    per_image = (CALIB["adl_target"] / b.batch_size + CALIB["write"]) / b.workers
+    assert added == pytest.approx(b.train_pairs * per_image)
     # the grid's caches cost by their members: 1x1 < 1x2 = 2x1 < the full ensemble (roughly)
     cost = {
         m: E.estimate_seconds(dataclasses.replace(b, methods=("laplacian_ce", "midas", m)), CALIB)["targets"]

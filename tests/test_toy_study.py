@@ -124,15 +124,16 @@ def test_study_configuration_and_command_line() -> None:
 
 def test_study_estimate_scales_with_seeds_and_workers() -> None:
     calib = {"step_gwc": 0.4, "step_concat": 0.5, "forward_gwc": 0.05, "forward_concat": 0.06}
+    calib.update(eval=1.0, pair=0.05, target=0.3, write=0.01, read=0.002, step_mixture=0.45, workers=2.0)
     study = C.PRESETS["study"]
     est = R.estimate_seconds(study, calib)
     more = R.estimate_seconds(dataclasses.replace(study, seeds=tuple(range(10))), calib)
     one = R.estimate_seconds(dataclasses.replace(study, workers=1), calib)
-    default = R.estimate_seconds(C.PRESETS["default"], calib)
+    full = R.estimate_seconds(C.PRESETS["full"], calib)
     assert more["students"] == pytest.approx(2 * est["students"], rel=0.05)
     assert one["students"] > 1.7 * est["students"] and one["ensemble"] > 1.7 * est["ensemble"]
-    # four target caches, one of them from 2 of the 4 members: between 3 and 4 of the default's 2
-    per_cache = default["targets"] / 2
+    # four target caches, one of them from 2 of the 4 members: between 3 and 4 of --full's 2
+    per_cache = full["targets"] / 2
     assert 3 * per_cache < est["targets"] < 4 * per_cache
 
 

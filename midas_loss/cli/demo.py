@@ -1,10 +1,13 @@
 """``midas-loss demo``: the command line of the toy mini-pipeline (:mod:`midas_loss.toy`).
 
-Also ``python examples/mini_pipeline.py [options]``. ``--study`` runs the same pipeline with
-the study's configuration (every arm of :data:`midas_loss.toy.config.STUDY_ARMS` x 5 seeds)
-and writes the paired statistics against LaplacianCE (``study.md``); ``--study baselines``
-runs the paper's baselines and ensemble grid (:data:`midas_loss.toy.config.BASELINE_ARMS` x 3
-seeds) against MIDAS and LaplacianCE, with the paper's orderings (Tables 3-5).
+Also ``python examples/mini_pipeline.py [options]``. Without a preset option it runs the
+default configuration (every stage; smooth-L1 and MIDAS against LaplacianCE over 4 paired
+seeds, minutes on a CPU); ``--full`` the larger one, ``--quick`` and ``--smoke`` shorter ones. ``--study`` runs
+the same pipeline with the study's configuration (every arm of
+:data:`midas_loss.toy.config.STUDY_ARMS` x 5 seeds) and writes the paired statistics against
+LaplacianCE (``study.md``); ``--study baselines`` runs the paper's baselines and ensemble grid
+(:data:`midas_loss.toy.config.BASELINE_ARMS` x 3 seeds) against MIDAS and LaplacianCE, with
+the paper's orderings (Tables 3-5).
 """
 
 from __future__ import annotations
@@ -31,7 +34,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     d = PRESETS["default"]
     p = parser
     g = p.add_mutually_exclusive_group()
-    g.add_argument("--quick", action="store_true", help="the <= 2 minute configuration")
+    g.add_argument(
+        "--full",
+        action="store_true",
+        help="the larger run (600 pairs, 4 methods x 2 seeds, 400 steps; about 4x the default's "
+        "time, estimate printed first)",
+    )
+    g.add_argument("--quick", action="store_true", help="a shorter run (half resolution only)")
     g.add_argument("--smoke", action="store_true", help="a few seconds: checks that it runs (CI)")
     g.add_argument(
         "--study",
@@ -98,7 +107,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
 
 def config_from_args(args: argparse.Namespace) -> DemoConfig:
     """The :class:`DemoConfig` that parsed arguments of :func:`add_arguments` describe."""
-    preset = "smoke" if args.smoke else "quick" if args.quick else "default"
+    preset = "smoke" if args.smoke else "quick" if args.quick else "full" if args.full else "default"
     if args.study:
         preset = args.study
     cfg = PRESETS[preset]

@@ -363,16 +363,18 @@ class DemoConfig:
             )
 
 
-#: Named configurations: ``default`` (the full run), ``quick`` (fewer pairs, steps and seeds,
-#: half resolution only), ``smoke`` (the CI test, evaluated at quarter resolution) and
-#: ``study`` (the paired study: the default's data, ensemble and training, every arm of
-#: :data:`STUDY_ARMS` x 5 seeds, sized for <= 90 minutes on an idle 2-core machine) and
-#: ``baselines`` (the paper's Tables 3-5: the same data and ensemble, every arm of
-#: :data:`BASELINE_ARMS` x 3 seeds x 200 steps, compared with MIDAS and with LaplacianCE;
-#: sized for <= 120 minutes on a 2-core machine shared with about two other busy processes).
-#: Running times: docs/mini_pipeline.md.
+#: Named configurations: ``default`` (every stage in minutes: smooth-L1, LaplacianCE and MIDAS
+#: x 4 paired seeds), ``full`` (:class:`DemoConfig`'s own values: 600 pairs, width 32, 4
+#: methods x 2 seeds, 400 steps), ``quick``, ``smoke`` (the CI test, quarter resolution),
+#: ``study`` (the full run's data, ensemble and training, :data:`STUDY_ARMS` x 5 seeds) and
+#: ``baselines`` (the paper's Tables 3-5: :data:`BASELINE_ARMS` x 3 seeds x 200 steps, compared
+#: with MIDAS and with LaplacianCE). Running times: docs/mini_pipeline.md.
 PRESETS: dict[str, DemoConfig] = {
-    "default": DemoConfig(),
+    "default": DemoConfig(
+        train_pairs=240, member_steps=120, net_width=16, steps=100, seeds=(0, 1, 2, 3),
+        methods=("smooth_l1", "laplacian_ce", "midas"),
+    ),
+    "full": DemoConfig(),
     "study": DemoConfig(out="midas_study", methods=STUDY_ARMS, seeds=(0, 1, 2, 3, 4), study=True),
     "baselines": DemoConfig(
         out="midas_baselines",

@@ -32,6 +32,8 @@ Stages (``python examples/mini_pipeline.py`` or ``midas-loss demo``):
    constant predictors are reported for scale: the median training disparity (the same value
    in pixels at both resolutions) and, marked as an oracle, the median of the test image's own
    ground truth.
+6. **summary**: each method's paired EPE difference to LaplacianCE over the seeds with its 95 %
+   t-interval, and whether it is larger than its noise (:func:`~midas_loss.toy.report.summarize`).
 
 Networks train side by side in ``workers`` processes with one thread each (on two cores this
 gives more throughput than one process with two threads). Nothing is tuned on the test image:
@@ -70,10 +72,18 @@ import torch
 
 from ..core.progress import Progress
 from .config import LABELS, METHODS, PRESETS, TARGETS, DemoConfig
-from .report import format_tables, jsonable, write_figures
+from .report import (
+    format_summary,
+    format_tables,
+    jsonable,
+    summarize,
+    write_figures,
+    write_text,
+)
 from .runner import (
     Runner,
     calibrate,
+    describe,
     estimate_seconds,
     generate_targets,
     num_slots,
@@ -189,27 +199,21 @@ def run_pipeline(
     resolutions = {cfg.eval_scale: cfg.num_bins}
     if cfg.full_resolution:
         resolutions["full"] = cfg.full_bins
-    n_members = len(cfg.member_archs) * len(cfg.member_seeds)
-    n_students = len(cfg.methods) * len(cfg.seeds)
-
-    calib = calibrate(cfg)
+    n_members, n_students = len(cfg.member_archs) * len(cfg.member_seeds), len(cfg.methods) * len(cfg.seeds)
+    runner = Runner(cfg.workers, cfg.threads)
+    try:
+        calib = calibrate(
+            cfg, lambda fn, a: runner.map(fn, a, Progress(len(a), "calibration", enabled=False))
+        )
+    except BaseException:
+        runner.close()
+        raise
     est = estimate_seconds(cfg, calib)
     say(f"midas-loss {'study' if cfg.study else 'mini-pipeline'} -> {out}")
-    say(
-        f"  {cfg.train_pairs} toy pairs {cfg.height}x{cfg.width}, D = {cfg.num_bins}; "
-        f"ensemble {n_members} x TinyStereoNet(width {cfg.net_width}) "
-        f"{'/'.join(cfg.member_archs)} x seeds {list(cfg.member_seeds)}, {cfg.member_steps} steps; "
-        f"students {cfg.student_arch}: {len(cfg.methods)} methods x seeds {list(cfg.seeds)}, "
-        f"{cfg.steps} steps, batch {cfg.batch_size}; {cfg.workers} worker process(es) x "
-        f"{cfg.threads} thread(s)"
-    )
-    say("  measured here: " + ", ".join(f"{k} {v:.3f} s" for k, v in calib.items()))
-    say(
-        f"  estimated time: ~{est['total'] / 60:.1f} min ("
-        + ", ".join(f"{k} {v / 60:.1f}" for k, v in est.items() if k != "total")
-        + " min)"
-    )
+    for line in describe(cfg, calib, est):
+        say(line)
     if dry_run:
+        runner.close()
         return {"config": asdict(cfg), "calibration": calib, "estimate": est}
 
     out.mkdir(parents=True, exist_ok=True)
@@ -231,7 +235,6 @@ def run_pipeline(
 
         return write
 
-    runner = Runner(cfg.workers, cfg.threads)
     try:
         # 1. data
         t0 = time.perf_counter()
@@ -389,31 +392,26 @@ def run_pipeline(
         }
         if cfg.figures:
             results["figures"] += write_study_figures(results, out, say)
+    results["summary"] = summarize(results["students"], list(resolutions))
     timings["report"] = time.perf_counter() - t0
     timings["total"] = time.perf_counter() - t_start
     results["seconds"] = timings
+    cells = "cells: mean ± half-range over seeds (EPE in px, >N px in % of pixels with ground truth)"
+    summary = format_summary(results["summary"]) if results["summary"] else ""
     results["tables"] = format_tables(results)
-    (out / "results.json").write_text(json.dumps(jsonable(results), indent=1))
-    (out / "table.md").write_text(results["tables"] + "\n")
-    say("")
-    say(results["tables"])
-    say("cells: mean ± half-range over seeds (EPE in px, >N px in % of pixels with ground truth)")
+    write_text(out / "results.json", json.dumps(jsonable(results), indent=1))
+    write_text(out / "table.md", "\n".join([results["tables"], cells, "", summary]).rstrip() + "\n")
+    say("\n" + results["tables"] + "\n" + cells + ("\n\n" + summary if summary else ""))
     if cfg.study:
-        (out / "study.md").write_text(format_study(results))
+        write_text(out / "study.md", format_study(results))
         say("")
         say((out / "study.md").read_text())
     say(
         "time: "
         + ", ".join(f"{k} {v / 60:.1f} min" for k, v in timings.items())
-        + f" (estimate {est['total'] / 60:.1f} min)"
+        + f" (estimate {est['total'] / 60:.1f} min; calibration {calib['seconds']:.0f} s before it)"
     )
-    say(
-        f"wrote {out / 'results.json'}, {out / 'table.md'}"
-        + (f", {out / 'study.md'}" if cfg.study else "")
-        + (
-            f", {len(results['figures'])} figures in {out / 'figures'}"
-            if results["figures"]
-            else ""
-        )
-    )
+    figs = f", {len(results['figures'])} figures in {out / 'figures'}" if results["figures"] else ""
+    study = f", {out / 'study.md'}" if cfg.study else ""
+    say(f"wrote {out / 'results.json'}, {out / 'table.md'}{study}{figs}")
     return results

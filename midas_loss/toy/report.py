@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+import os
+import tempfile
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -11,7 +13,18 @@ import numpy as np
 
 from .config import LABELS, THRESHOLDS
 
-__all__ = ["Figures", "figures", "format_tables", "jsonable", "write_figures"]
+__all__ = [
+    "Figures",
+    "figures",
+    "format_summary",
+    "format_tables",
+    "jsonable",
+    "summarize",
+    "write_figures",
+    "write_text",
+]
+
+_ESTIMATORS = {"dme": "DME", "soft_argmin": "soft-argmin"}
 
 
 def _agg(values: list[float]) -> tuple[float, float]:
@@ -190,3 +203,112 @@ def jsonable(x: Any) -> Any:
     if isinstance(x, float) and not math.isfinite(x):
         return None
     return x
+
+
+def write_text(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` atomically (a temporary file in its folder, then a rename)."""
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def summarize(
+    students: Sequence[dict[str, Any]],
+    resolutions: Sequence[str],
+    baseline: str = "laplacian_ce",
+    metric: str = "epe",
+) -> dict[str, Any] | None:
+    """Whether each method differs from ``baseline`` by more than the noise of the paired seeds.
+
+    For every other method (MIDAS first), resolution and estimator: the paired difference
+    ``method - baseline`` of ``metric`` over the seeds both trained and its 95 % paired
+    t-interval (:func:`midas_loss.toy.stats.paired_difference`); a difference is larger than
+    its noise where its interval excludes 0. Nothing is corrected for the number of intervals
+    (the summary gives the count expected by chance).
+
+    Args:
+        students: The pipeline's student records (``method``, ``seed``, ``scores``).
+        resolutions: The evaluation resolutions.
+        baseline: The method the others are compared with.
+        metric: The metric (``"epe"``, ``"bad_1"``, ...).
+
+    Returns:
+        ``{"baseline", "metric", "seeds", "arms", "expected_by_chance"}``, ``arms`` mapping each
+        method to ``{"rows", "decided", "larger_than_noise"}`` (``rows``: one per resolution and
+        estimator, with the difference's ``mean``, ``low``, ``high``, ``better``, ``n``,
+        ``excludes_zero``); ``None`` without the baseline and another method on 2 shared seeds.
+    """
+    from .stats import paired_difference
+
+    runs: dict[str, dict[int, Any]] = {}
+    for s in students:
+        runs.setdefault(s["method"], {})[int(s["seed"])] = s["scores"]
+    if baseline not in runs:
+        return None
+    others = sorted((m for m in runs if m != baseline), key=lambda m: (m != "midas", list(runs).index(m)))
+    seeds = sorted(set(runs[baseline]).intersection(*(runs[m] for m in others)))
+    if not others or len(seeds) < 2:
+        return None
+    arms: dict[str, Any] = {}
+    for arm in others:
+        rows = []
+        for res in resolutions:
+            for est in _ESTIMATORS:
+                a = [runs[arm][i][res][est][metric] for i in seeds]
+                b = [runs[baseline][i][res][est][metric] for i in seeds]
+                d = paired_difference(a, b)
+                rows.append(
+                    {"resolution": res, "estimator": est, "mean": d.mean, "low": d.low,
+                     "high": d.high, "better": d.better, "n": d.n, "excludes_zero": d.excludes_zero}
+                )
+        decided = [f"{r['resolution']}/{r['estimator']}" for r in rows if r["excludes_zero"]]
+        arms[arm] = {"rows": rows, "decided": decided, "larger_than_noise": bool(decided)}
+    return {
+        "baseline": baseline,
+        "metric": metric,
+        "seeds": seeds,
+        "arms": arms,
+        "expected_by_chance": 0.05 * len(resolutions) * len(_ESTIMATORS),
+    }
+
+
+def format_summary(summary: dict[str, Any]) -> str:
+    """The lines of :func:`summarize`'s result that the pipeline prints and ``table.md`` ends
+    with: one interval per method, resolution and estimator, then each method's answer, yes
+    or no."""
+    base = LABELS[summary["baseline"]]
+    unit = "px" if summary["metric"] == "epe" else "pp"
+    n = len(summary["seeds"])
+    lines = [
+        f"Summary: each method - {base}, {summary['metric'].upper()} in {unit}, paired over seeds "
+        f"{summary['seeds']} (mean [95 % paired t-interval], seeds where the method is better):",
+        "",
+    ]
+    answers = []
+    for m, arm in summary["arms"].items():
+        for r in arm["rows"]:
+            verdict = "within the noise"
+            if r["excludes_zero"]:
+                verdict = f"larger than the noise: {LABELS[m] if r['mean'] < 0 else base} better"
+            lines.append(
+                f"- {LABELS[m]}, {r['resolution']} resolution, {_ESTIMATORS[r['estimator']]}: "
+                f"{r['mean']:+.2f} [{r['low']:+.2f}, {r['high']:+.2f}] ({r['better']}/{n} "
+                f"better), {verdict}"
+            )
+        k, total = len(arm["decided"]), len(arm["rows"])
+        if arm["larger_than_noise"]:
+            answers.append(f"{LABELS[m]}: yes, in {k} of {total} intervals ({', '.join(arm['decided'])})")
+        else:
+            answers.append(f"{LABELS[m]}: no, all {total} intervals include 0")
+    lines += ["", f"Is the difference to {base} larger than its noise ({n} paired seeds)?"]
+    lines += [f"- {a}" for a in answers]
+    lines.append(
+        f"(95 % intervals, not corrected for their number: by chance about "
+        f"{summary['expected_by_chance']:.1f} of a method's {total} would exclude 0.)"
+    )
+    return "\n".join(lines)

@@ -32,12 +32,13 @@ import torch
 from ..core.processes import worker_context
 from ..core.progress import Progress
 from .config import DemoConfig
-from .estimate import calibrate, estimate_seconds, schedule
+from .estimate import calibrate, describe, estimate_seconds, schedule
 from .training import evaluate_checkpoint, train
 
 __all__ = [
     "Runner",
     "calibrate",
+    "describe",
     "estimate_seconds",
     "generate_targets",
     "init_worker",
