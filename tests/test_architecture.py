@@ -86,6 +86,7 @@ CLI_OPTIONS = {
     "demo": {
         "--batch-size": None,
         "--dry-run": False,
+        "--full": False,
         "--member-archs": None,
         "--member-seeds": None,
         "--member-steps": None,
