@@ -3,28 +3,14 @@ per crop size, and no difference outside the crop's edge columns."""
 
 from __future__ import annotations
 
-import runpy
-import sys
-from pathlib import Path
-
 import pytest
+from _scripts import run_benchmark
 
 pytest.importorskip("skimage")
 
-SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "adl_crop_table.py"
-
 
 def test_adl_crop_table_quick(monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]) -> None:
-    monkeypatch.setattr(sys, "argv", [str(SCRIPT), "--quick"])
-    monkeypatch.setattr(sys, "path", list(sys.path))  # the script puts benchmarks/ first
-    import torch
-
-    threads = torch.get_num_threads()
-    try:
-        runpy.run_path(str(SCRIPT), run_name="__main__")
-    finally:
-        torch.set_num_threads(threads)
-    out = capsys.readouterr().out.splitlines()
+    out = run_benchmark("adl_crop_table.py", ["--quick"], monkeypatch, capsys)
     assert out[0].startswith("machine: ") and "1 thread(s)" in out[0]
     rows = [[c.strip() for c in line.strip("|").split("|")] for line in out if line.startswith("| ") and "x" in line.split("|")[1]]
     assert [r[0] for r in rows] == ["32x64", "16x48"]

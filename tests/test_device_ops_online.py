@@ -10,7 +10,7 @@ from collections.abc import Callable
 
 import pytest
 import torch
-from torch import nn
+from _members import ConvMember
 
 from midas_loss import MidasTarget, OnlineTarget
 from midas_loss.kernels.launches import OpCounter
@@ -22,18 +22,6 @@ CORNERS = [(0, 0), (24, 56), (12, 40), (0, 56), (24, 0), (12, 40), (5, 7), (12, 
 pytestmark = pytest.mark.usefixtures("device_schedule")  # tests/conftest.py
 
 
-class Member(nn.Module):
-    """A fixed random 3x3 convolution of both images, softmax over D bins."""
-
-    def __init__(self, seed: int) -> None:
-        super().__init__()
-        torch.manual_seed(seed)
-        self.conv = nn.Conv2d(6, D, 3, padding=1)
-
-    def forward(self, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
-        return (self.conv(torch.cat((left, right), 1)) * 3.0).softmax(1)
-
-
 def _count(fn: Callable[[], object]) -> tuple[OpCounter, int]:
     """The operations of ``fn`` and its host syncs (``.item()`` under inference mode, which
     reaches the dispatcher as ``item``, included: :data:`~midas_loss.kernels.launches.SYNC_OPS`)."""
@@ -43,7 +31,7 @@ def _count(fn: Callable[[], object]) -> tuple[OpCounter, int]:
 
 
 def _online(target: MidasTarget, **kw) -> tuple[OnlineTarget, list[int]]:
-    members = [Member(i).eval() for i in range(M)]
+    members = [ConvMember(i, D).eval() for i in range(M)]
     calls = [0] * M
     for k, m in enumerate(members):
         m.register_forward_pre_hook(lambda *_, k=k: calls.__setitem__(k, calls[k] + 1))

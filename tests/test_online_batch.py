@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import pytest
 import torch
+from _members import ConvMember
 from test_online import D, ShiftMember, _same_target, members, scene
 from torch import nn
 
@@ -15,18 +16,6 @@ from midas_loss.online_windows import cut, plan_windows, shifted_window
 
 #: Crops (y0, x0) of 8 x 12 in a 28 x 64 image: every border and corner, and the middle.
 CORNERS = [(0, 0), (20, 52), (10, 30), (0, 52), (20, 0), (10, 30), (3, 5), (12, 40)]
-
-
-class ConvMember(nn.Module):
-    """A fixed random 3x3 convolution of both images, softmax over D bins (autocast-eligible)."""
-
-    def __init__(self, seed: int) -> None:
-        super().__init__()
-        torch.manual_seed(seed)
-        self.conv = nn.Conv2d(6, D, 3, padding=1)
-
-    def forward(self, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
-        return (self.conv(torch.cat((left, right), 1)) * 3.0).softmax(1)
 
 
 def _calls(modules: list[nn.Module]) -> list[int]:
@@ -82,7 +71,7 @@ def test_one_call_per_member_at_borders_and_in_the_middle(b: int) -> None:
     """Every crop of the batch, at a border or not, has a window of one size: each member
     runs once; the target is the one of the members run sample by sample (up to rounding)."""
     left, right, _, cd, crops = _batch(b)
-    ens = [ConvMember(i).eval() for i in range(3)]
+    ens = [ConvMember(i, D).eval() for i in range(3)]
     calls = _calls(ens)
     target = DistillationTarget("average")
     online = OnlineTarget(ens, num_bins=D, pad_to=8, margin=2, target=target)
@@ -177,7 +166,7 @@ def test_value_check_on_either_schedule(monkeypatch: pytest.MonkeyPatch) -> None
 @pytest.mark.parametrize(("precision", "atol"), [("bf16", 1e-2), ("fp16", 2e-3)])
 def test_reduced_precision_members_give_a_float32_target_close_to_fp32(precision: str, atol: float) -> None:
     left, right, _, cd, crops = _batch(4)
-    ens = [ConvMember(i).eval() for i in range(2)]
+    ens = [ConvMember(i, D).eval() for i in range(2)]
     target = DistillationTarget("average")  # dense: a smooth function of the volumes
     ref = OnlineTarget(ens, num_bins=D, pad_to=8, margin=2, target=target)(left, right, cd, crops)
     got = OnlineTarget(ens, num_bins=D, pad_to=8, margin=2, target=target, precision=precision)(  # type: ignore[arg-type]

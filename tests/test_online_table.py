@@ -2,26 +2,12 @@
 
 from __future__ import annotations
 
-import runpy
-import sys
-from pathlib import Path
-
 import pytest
-
-SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "online_table.py"
+from _scripts import run_benchmark
 
 
 def test_online_table_quick(monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]) -> None:
-    monkeypatch.setattr(sys, "argv", [str(SCRIPT), "--quick", "--threads", "1"])
-    monkeypatch.setattr(sys, "path", list(sys.path))  # the script puts benchmarks/ first
-    import torch
-
-    threads = torch.get_num_threads()
-    try:
-        runpy.run_path(str(SCRIPT), run_name="__main__")
-    finally:
-        torch.set_num_threads(threads)
-    out = capsys.readouterr().out.splitlines()
+    out = run_benchmark("online_table.py", ["--quick", "--threads", "1"], monkeypatch, capsys)
     assert out[0].startswith("machine: ")
     rows = {(int(line[:2]), line[3:23].strip()): line[23:].split() for line in out if line[:2] in (" 1", " 2")}
     assert list(rows) == [(b, t) for b in (1, 2) for t in ("cache", "online, per sample", "online")]
