@@ -8,8 +8,10 @@ from __future__ import annotations
 
 import pytest
 import torch
+from _members import ConvMember
 from test_compile import _COMPILERS, _inductor_settings  # noqa: F401  (the fixture, used by name)
-from test_online_batch import ConvMember, _batch, _calls
+from test_online import D
+from test_online_batch import _batch, _calls
 
 from midas_loss import DistillationTarget, MidasTarget, OnlineTarget
 from midas_loss.online_windows import plan_windows
@@ -29,7 +31,7 @@ pytestmark = [
 def test_compiled_members_give_the_eager_target() -> None:
     left, right, _, cd, crops = _batch(4)
     assert len(plan_windows([(28, 64)] * 4, crops, 16, 2)) == 1  # one window size: one compile
-    member = ConvMember(0).eval()
+    member = ConvMember(0, D).eval()
     calls = _calls([member])
     options = {"target": DistillationTarget("average"), "num_bins": 16, "pad_to": 8, "margin": 2}
     eager = OnlineTarget([member], **options)
