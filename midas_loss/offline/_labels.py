@@ -5,24 +5,25 @@ Internal to :mod:`midas_loss.offline` (``generate.py`` drives it). A target whos
 per sample the disparity is read (by the ``DataLoader``'s workers), the target is built on the
 run's device (:func:`.stages.build_label_target`), put in its stored form
 (:func:`.stages.finish_target`) and written by a background thread
-(:func:`.stages.write_target`), the same stages and file format as the ensemble's targets.
+(:class:`._writer.BackgroundWriter`), the same stages, writer and file format as the
+ensemble's targets.
 """
 
 from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from concurrent.futures import Future, ThreadPoolExecutor
 from typing import Any
 
 import torch
 from torch import nn
 
 from ..io.filelist import StereoSample
+from ._writer import BackgroundWriter, Interval
 from .claims import ClaimedSamples
 from .samples import LabelReader
-from .stages import WriteSettings, build_label_target, finish_target, write_target
-from .summary import GenerationSummary, ImageStats
+from .stages import WriteSettings, build_label_target, finish_target
+from .summary import GenerationSummary
 
 __all__ = ["MEMBER_ARGUMENTS", "check_label_only", "run_label_targets"]
 
@@ -87,11 +88,6 @@ def check_label_only(target: nn.Module, ensemble: object, **member_args: object)
             )
     return int(num_bins)
 
-Interval = tuple[float, float]
-
-#: Files written in the background and not yet counted, at most.
-_PENDING = 2
-
 
 def run_label_targets(
     target: nn.Module,
@@ -139,38 +135,13 @@ def run_label_targets(
     loader = torch.utils.data.DataLoader(
         LabelReader(todo), batch_size=None, sampler=claimed, num_workers=workers
     )
-    release = claimed.book.release
     target = target.to(dev)
     building: list[Interval] = []
-    writing: list[Interval] = []
-    pending: list[tuple[Future[tuple[int, Interval]], str, ImageStats]] = []
-
-    def failed(path: str, err: str) -> None:
-        summary.failed.append((path, err))
-        release(path)
-        fail(path, err)
-
-    def write(path: str, stored: torch.Tensor, num_bins: int, source: dict[str, str]) -> tuple[int, Interval]:
-        t0 = time.monotonic()
-        n = write_target(path, stored, num_bins, source, ws)
-        return n, (t0, time.monotonic())
-
-    def drain(block: bool) -> None:
-        while pending and (block or len(pending) > _PENDING or pending[0][0].done()):
-            fut, path, stats = pending.pop(0)
-            try:
-                nbytes, interval = fut.result()
-                writing.append(interval)
-                summary.add_written(nbytes, stats)
-                release(path)
-            except Exception as e:
-                failed(path, f"{type(e).__name__}: {e}")
-
-    with ThreadPoolExecutor(max_workers=1) as writer:
+    with BackgroundWriter(ws, summary, claimed.book, fail) as out:
         for j, disp, err in loader:
             path, sample = paths[j], todo[j]
             if err is not None:
-                failed(path, f"RuntimeError: {err}")
+                out.failed(path, f"RuntimeError: {err}")
             else:
                 try:
                     t0 = time.monotonic()
@@ -178,12 +149,12 @@ def run_label_targets(
                     stored, stats = finish_target(params, ws)
                     building.append((t0, time.monotonic()))
                     source = {"left": sample.left, "right": sample.right, "disparity": sample.disparity}
-                    pending.append((writer.submit(write, path, stored, num_bins, source), path, stats))
+                    out.submit(path, stored, num_bins, source, stats)
                 except Exception as e:
-                    failed(path, f"{type(e).__name__}: {e}")
-            drain(block=False)
+                    out.failed(path, f"{type(e).__name__}: {e}")
+            out.drain(block=False)
             bar.update(1)
-        drain(block=True)
+        out.drain(block=True)
     summary.target_seconds += sum(b - a for a, b in building)
-    summary.write_seconds += sum(b - a for a, b in writing)
+    summary.write_seconds += sum(b - a for a, b in out.writing)
     summary.target_device = "device"

@@ -14,13 +14,13 @@ import pickle
 import sys
 import time
 from collections.abc import Callable
-from concurrent.futures import Future, ThreadPoolExecutor
 from typing import Any
 
 import torch
 from torch import Tensor, nn
 
 from ..io.filelist import StereoSample
+from ._writer import BackgroundWriter, Interval
 from .claims import ClaimBook
 from .pipeline import (
     Result,
@@ -33,18 +33,10 @@ from .pipeline import (
     overlap_seconds,
     worker_threads,
 )
-from .stages import (
-    WriteSettings,
-    build_target,
-    finish_target,
-    run_members,
-    write_target,
-)
-from .summary import GenerationSummary, ImageStats
+from .stages import WriteSettings, build_target, finish_target, run_members
+from .summary import GenerationSummary
 
 __all__ = ["TargetLoop"]
-
-Interval = tuple[float, float]
 
 
 def _sync(dev: torch.device) -> None:
@@ -88,7 +80,6 @@ class TargetLoop:
         claims: ClaimBook,
     ) -> None:
         self.members, self.target, self.dev, self.ws = members, target, dev, ws
-        self.claims = claims
         self.mode = target_device
         self.on_cpu = dev.type == "cpu"
         self.cores = cores_available()
@@ -97,14 +88,13 @@ class TargetLoop:
         )
         self.max_in_flight = max_in_flight
         self.pad_to, self.cast = pad_to, cast
-        self.summary, self._fail = summary, fail
+        self.summary = summary
+        self.out = BackgroundWriter(ws, summary, claims, fail)
         self.pool: TargetPool | None = None
         self.cpu_target: nn.Module | None = None
         self.inference: list[Interval] = []
         self.building: list[Interval] = []
-        self.writing: list[Interval] = []
         self.paths: dict[int, str] = {}
-        self.writes: list[tuple[Future[tuple[int, Interval]], str, ImageStats]] = []
         self._threads = torch.get_num_threads()
         self._member_threads = self._threads if self.on_cpu else None
         self.images_left = 0  # after the first image, for "auto"
@@ -202,49 +192,27 @@ class TargetLoop:
                 t3 = time.monotonic()
                 stored, stats = finish_target(params, self.ws)
                 self.building.append((t3, time.monotonic()))
-                fut = self._writer.submit(self._write, path, stored, num_bins, source)
-                self.writes.append((fut, path, stats))
+                self.out.submit(path, stored, num_bins, source, stats)
         except WorkerStartError:
             raise
         except Exception as e:
-            self._failed(path, f"{type(e).__name__}: {e}")
+            self.out.failed(path, f"{type(e).__name__}: {e}")
         self.drain(block=False)
-
-    def _write(
-        self, path: str, stored: Tensor, num_bins: int, source: dict[str, str]
-    ) -> tuple[int, Interval]:
-        t0 = time.monotonic()
-        n = write_target(path, stored, num_bins, source, self.ws)
-        return n, (t0, time.monotonic())
-
-    def _failed(self, path: str, err: str) -> None:
-        self.summary.failed.append((path, err))
-        self.claims.release(path)
-        self._fail(path, err)
 
     def drain(self, block: bool) -> None:
         """Count what has finished (everything, waiting, when ``block``)."""
-        while self.writes and (block or len(self.writes) > 2 or self.writes[0][0].done()):
-            fut, path, stats = self.writes.pop(0)
-            try:
-                nbytes, interval = fut.result()
-                self.writing.append(interval)
-                self.summary.add_written(nbytes, stats)
-                self.claims.release(path)
-            except Exception as e:
-                self._failed(path, f"{type(e).__name__}: {e}")
+        self.out.drain(block)
         if self.pool is not None:
             for r in self.pool.results(block=block):
                 self._result(r)
 
     def _result(self, r: Result) -> None:
         self.building.append(r.target)
-        self.writing.append(r.write)
+        self.out.writing.append(r.write)
         if r.error is not None or r.stats is None:
-            self._failed(self.paths[r.index], r.error or "no result")
+            self.out.failed(self.paths[r.index], r.error or "no result")
         else:
-            self.summary.add_written(r.nbytes, r.stats)
-            self.claims.release(self.paths[r.index])
+            self.out.written(r.nbytes, r.stats, self.paths[r.index])
 
     # ---- the whole share
     def run(self, loader: Any, todo: list[StereoSample], paths: list[str], bar: Any) -> None:
@@ -253,13 +221,13 @@ class TargetLoop:
         self.images_left = len(todo) - 1
         ok = False
         try:
-            with ThreadPoolExecutor(max_workers=1) as self._writer:
+            with self.out:
                 batches = iter(loader)  # forks the loader's workers (see _start_cpu)
                 if self.mode == "cpu" and self.workers > 0 and self.pool is None:
                     self._start_cpu()
                 for j, left, right, disp, err in batches:
                     if err is not None:
-                        self._failed(paths[j], f"RuntimeError: {err}")
+                        self.out.failed(paths[j], f"RuntimeError: {err}")
                     else:
                         self.image(j, todo[j], paths[j], (left, right, disp))
                     bar.update(1)
@@ -273,8 +241,8 @@ class TargetLoop:
         s = self.summary
         s.inference_seconds += sum(b - a for a, b in self.inference)
         s.target_seconds += sum(b - a for a, b in self.building)
-        s.write_seconds += sum(b - a for a, b in self.writing)
-        s.overlap_seconds += overlap_seconds(self.inference, self.building + self.writing)
+        s.write_seconds += sum(b - a for a, b in self.out.writing)
+        s.overlap_seconds += overlap_seconds(self.inference, self.building + self.out.writing)
         s.target_device = self.mode if self.mode != "auto" else "device"
         s.target_workers = self.workers if self.pool is not None else 0
 
