@@ -224,9 +224,11 @@ class DistillationTarget(nn.Module):
     def extra_repr(self) -> str:
         return ", ".join(f"{k}={v!r}" for k, v in self.hparams.items())
 
-    def forward(self, member_probs: Sequence[Tensor] | Tensor, disp: Tensor | None = None) -> Tensor:
-        """See :func:`distillation_target`."""
+    def forward(
+        self, member_probs: Sequence[Tensor] | Tensor, disp: Tensor | None = None, *, check_values: bool = True
+    ) -> Tensor:
+        """See :func:`distillation_target` (``check_values=False``: the volumes were checked already)."""
         return distillation_target(
             member_probs, disp, method=self.method, member=self.member,
-            temperature=self.temperature, label_scale=self.label_scale,
+            temperature=self.temperature, label_scale=self.label_scale, check_values=check_values,
         )

@@ -36,7 +36,7 @@ from .core.checks import (
 )
 from .core.schedule import device_schedule
 from .core.slots import pad_slots
-from .distillation import DistillationTarget, distillation_target
+from .distillation import DistillationTarget
 from .family import target_kind, uses_members
 from .offline.inference import PRECISIONS, Precision, autocast_dtype, run_padded
 from .online_windows import (
@@ -47,7 +47,7 @@ from .online_windows import (
     plan_windows,
     stack_windows,
 )
-from .target import MidasTarget, midas_target
+from .target import MidasTarget
 
 __all__ = ["OnlineTarget", "crop_window"]
 
@@ -293,13 +293,9 @@ class OnlineTarget(nn.Module):
                     assert_volume_values(f"members[{k}]", v)
             elif self.check_values:
                 check_member_values("members", vols)
-            t = self.target
-            if isinstance(t, MidasTarget):
-                return midas_target(vols, disp, backend=t.backend, check_values=False, **t.hparams)
-            if isinstance(t, DistillationTarget):
-                return distillation_target(vols, disp, method=t.method, member=t.member, temperature=t.temperature,
-                                           label_scale=t.label_scale, check_values=False)
-            return t(vols, disp)
+            if isinstance(self.target, (MidasTarget, DistillationTarget)):
+                return self.target(vols, disp, check_values=False)
+            return self.target(vols, disp)
 
 
 def _check_crop(i: int, crop: Sequence[int], image: tuple[int, int]) -> None:

@@ -346,6 +346,8 @@ class MidasTarget(nn.Module):
         return ", ".join(f"{k}={v!r}" for k, v in self.hparams.items())
 
     @torch.no_grad()
-    def forward(self, member_probs: Sequence[Tensor] | Tensor, disp: Tensor) -> Tensor:
-        """See :func:`midas_target`."""
-        return midas_target(member_probs, disp, backend=self.backend, **self.hparams)
+    def forward(
+        self, member_probs: Sequence[Tensor] | Tensor, disp: Tensor, *, check_values: bool = True
+    ) -> Tensor:
+        """See :func:`midas_target` (``check_values=False``: the volumes were checked already)."""
+        return midas_target(member_probs, disp, backend=self.backend, check_values=check_values, **self.hparams)
