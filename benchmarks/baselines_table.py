@@ -115,7 +115,7 @@ def main() -> None:
         h, w = (int(s) for s in size.split("x"))
         vols, label = ensemble(args.members, 1, args.bins, h, w)
         for name, (family, build) in rows.items():
-            def run(build: Builder = build) -> torch.Tensor:
+            def run(build: Builder = build, vols: list[torch.Tensor] = vols, label: torch.Tensor = label) -> torch.Tensor:
                 return build(vols, label, args.bins)
 
             out, extra = peak_extra_mib(run)
@@ -126,7 +126,10 @@ def main() -> None:
             loss = loss_for_target(build_target(family), args.bins)  # type: ignore[arg-type]
             logits = torch.randn(1, args.bins, h, w, requires_grad=True)
 
-            def step(loss: torch.nn.Module = loss, out: torch.Tensor = out, logits: torch.Tensor = logits) -> None:
+            def step(
+                loss: torch.nn.Module = loss, out: torch.Tensor = out, logits: torch.Tensor = logits,
+                label: torch.Tensor = label,
+            ) -> None:
                 loss(torch.softmax(logits, 1), out, label).backward()
 
             loss_ms = _median_ms(step, args.repeat)

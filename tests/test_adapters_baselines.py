@@ -27,7 +27,12 @@ from midas_loss import (
     OnlineTarget,
     adl_target,
 )
-from midas_loss.adapters.baselines import DISTILLATION_METHODS, ONLINE_LOSSES, TARGET_LOSSES, dense_target_bytes
+from midas_loss.adapters.baselines import (
+    DISTILLATION_METHODS,
+    ONLINE_LOSSES,
+    TARGET_LOSSES,
+    dense_target_bytes,
+)
 from midas_loss.adapters.heads import LAYOUTS, LOSSES, pair_volumes, residual_loss
 from midas_loss.adapters.patching import patch_files
 from midas_loss.adapters.repositories import REPOSITORIES

@@ -17,7 +17,13 @@ import torch
 from test_adapters_capture import ThreadedReplicas, fake_device_key, load, pair
 from torch import nn
 
-from midas_loss import DistillationTarget, DistributionCE, MixtureLaplacianCE, OnlineTarget, adl_target
+from midas_loss import (
+    DistillationTarget,
+    DistributionCE,
+    MixtureLaplacianCE,
+    OnlineTarget,
+    adl_target,
+)
 from midas_loss.adapters import GWCNET_LAYOUT, PCWNET_LAYOUT, replica_loss
 from midas_loss.adapters import capture as capture_mod
 from midas_loss.adapters import loss as loss_mod

@@ -251,7 +251,14 @@ def test_igev_loss_keeps_the_gru_terms_and_pools_the_target() -> None:
 def test_adl_loss_is_built_from_the_label() -> None:
     """MIDAS.TARGET adl: the loss builds ADL's target from the batch's label and trains it with
     MixtureLaplacianCE(normalize=False); IGEV's coarse head gets it rendered that way, pooled."""
-    from midas_loss import ADLTarget, DistributionCE, MixtureLaplacianCE, adl_target, downsample_target, render_mixture
+    from midas_loss import (
+        ADLTarget,
+        DistributionCE,
+        MixtureLaplacianCE,
+        adl_target,
+        downsample_target,
+        render_mixture,
+    )
 
     spec = MODELS["GwcNet"]
     disp, _ = _batch()

@@ -283,7 +283,12 @@ def test_one_step_with_a_baseline(tree: Path, tmp_path: Path, target: str) -> No
     and Y_JITTER in it: ADL built from the crop's label in the loss (no cache, no members,
     upstream's data set; every parameter upstream's loss reaches gets a gradient), or a dense
     distillation target from two GwcNet members in the step, trained with DistributionCE."""
-    from midas_loss import ADLTarget, DistillationTarget, DistributionCE, MixtureLaplacianCE
+    from midas_loss import (
+        ADLTarget,
+        DistillationTarget,
+        DistributionCE,
+        MixtureLaplacianCE,
+    )
 
     root, _ = _data(tmp_path, "GwcNet")
     max_disp = CASES["GwcNet"][3]

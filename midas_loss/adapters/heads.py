@@ -25,9 +25,7 @@ from typing import Literal
 
 import torch
 import torch.nn.functional as F
-from torch import Tensor
-
-from torch import nn
+from torch import Tensor, nn
 
 from ..core.checks import check_choice, check_number, check_tensor
 from ..estimators import soft_argmin

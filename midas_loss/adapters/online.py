@@ -25,9 +25,7 @@ from typing import Any
 
 import numpy as np
 import torch
-from torch import Tensor
-
-from torch import nn
+from torch import Tensor, nn
 
 from ..core.checks import check_choice, check_number
 from ..io.images import IMAGENET_MEAN, IMAGENET_STD

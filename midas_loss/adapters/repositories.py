@@ -18,12 +18,12 @@ from typing import Any, Literal
 
 from torch import nn
 
+from .baselines import ONLINE_LOSSES, loss_target
 from .cachecheck import CacheReport
 from .capture import VolumeCapture, capture_volumes
 from .compat import Undo, no_cuda, warp_with
 from .heads import GWCNET_LAYOUT, PCWNET_LAYOUT, PSMNET_LAYOUT, HeadLayout
 from .member import MemberCompat, UpstreamMember
-from .baselines import ONLINE_LOSSES, loss_target
 from .online import build_online, online_options
 from .startup import ErrorHandler, argument_problems, check_run_cache, report_error
 from .training import TrainingAdapter

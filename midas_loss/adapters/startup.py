@@ -19,7 +19,12 @@ import os
 from collections.abc import Callable, Sequence
 from typing import NoReturn
 
-from .baselines import BASELINE_KINDS, DISTILLATION_METHODS, ONLINE_LOSSES, dense_target_bytes
+from .baselines import (
+    BASELINE_KINDS,
+    DISTILLATION_METHODS,
+    ONLINE_LOSSES,
+    dense_target_bytes,
+)
 from .cachecheck import CacheReport, check_cache
 from .heads import LOSSES
 from .online import ONLINE_OPTIONS
